@@ -1,0 +1,50 @@
+"""The ``facetrack`` console command.
+
+Each subsystem contributes its subcommands through a ``register(subparsers)`` function in
+its own ``cli`` module, listed in ``_COMMAND_MODULES``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+_COMMAND_MODULES = (
+    "service.core.cli",  # model build, track, eval
+    "service.fap.cli",  # fba decode / convert / render
+    "service.web.cli",  # serve
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the argument parser with every subsystem's subcommands."""
+    parser = argparse.ArgumentParser(prog="facetrack", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name in _COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:  # subsystem not written yet
+            if exc.name == name:
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the process exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except (ValueError, OSError) as exc:
+        print(f"facetrack: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
