@@ -28,7 +28,6 @@ __all__ = [
     "load_wfm",
     "parse_wfm",
     "rotation_matrix",
-    "project",
 ]
 
 
@@ -341,32 +340,3 @@ def rotation_matrix(rx: float, ry: float, rz: float) -> NDArray[np.float64]:
     r_y = np.array([[cy, 0, sy], [0, 1.0, 0], [-sy, 0, cy]])
     r_z = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1.0]])
     return r_z @ r_y @ r_x
-
-
-def project(
-    model_points: NDArray[np.float64], rx: float, ry: float, rz: float, tx: float, ty: float,
-    scale: float,
-) -> NDArray[np.float64]:
-    """Weak-perspective projection of model-frame points to image pixels.
-
-    Parameters
-    ----------
-    model_points : ndarray of shape (N, 3), float64
-    rx, ry, rz : float
-        Rotation angles in radians.
-    tx, ty : float
-        Image position of the model origin, pixels.
-    scale : float
-        Pixels per model unit.
-
-    Returns
-    -------
-    points : ndarray of shape (N, 2), float64
-        ``(x, y)`` pixel coordinates.
-    """
-    rot = rotation_matrix(rx, ry, rz)
-    xy = model_points @ rot[:2].T
-    out = np.empty((model_points.shape[0], 2))
-    out[:, 0] = scale * xy[:, 0] + tx
-    out[:, 1] = -scale * xy[:, 1] + ty
-    return out

@@ -1,0 +1,95 @@
+"""The tracked CANDIDE-3 face: parameter layout, geometry and projection.
+
+Parameter vector ``theta`` of length 27 (``N_PARAMS``)::
+
+    [rx, ry, rz, tx, ty, scale,  su_0 .. su_13,  au_0 .. au_6]
+
+Pose is the weak-perspective head pose (radians, pixels, pixels per model unit); ``su`` are
+the 14 shape units of the file (static per person), ``au`` the seven tracked action units
+(``ActionUnit`` order).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .candide import TRACKED_AU_ROWS, Wireframe, rotation_matrix
+
+__all__ = ["FaceGeometry", "N_POSE", "N_SU", "N_AU", "N_PARAMS", "SU", "AU", "POSE"]
+
+N_POSE = 6
+N_SU = 14
+N_AU = len(TRACKED_AU_ROWS)
+N_PARAMS = N_POSE + N_SU + N_AU
+POSE = slice(0, N_POSE)
+SU = slice(N_POSE, N_POSE + N_SU)
+AU = slice(N_POSE + N_SU, N_PARAMS)
+
+
+def _ro(a: NDArray) -> NDArray:
+    a = np.ascontiguousarray(a)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True)
+class FaceGeometry:
+    """Dense bases of the wireframe, frozen and read-only.
+
+    Attributes
+    ----------
+    mean : ndarray of shape (N, 3), float64
+        Neutral vertices ``s_bar``.
+    shape_basis : ndarray of shape (N, 3, 14), float64
+    au_basis : ndarray of shape (N, 3, 7), float64
+    faces : ndarray of shape (F, 3), int64
+    """
+
+    mean: NDArray[np.float64]
+    shape_basis: NDArray[np.float64]
+    au_basis: NDArray[np.float64]
+    faces: NDArray[np.int64]
+
+    @classmethod
+    def from_wireframe(cls, wf: Wireframe) -> FaceGeometry:
+        """Build the dense bases from a parsed ``.wfm``."""
+        return cls(
+            mean=_ro(wf.vertices.astype(np.float64)),
+            shape_basis=_ro(wf.shape_basis()),
+            au_basis=_ro(wf.animation_basis()),
+            faces=_ro(wf.faces),
+        )
+
+    @property
+    def n_vertices(self) -> int:
+        """Number of vertices ``N``."""
+        return int(self.mean.shape[0])
+
+    def vertices(
+        self, su: NDArray[np.float64], au: NDArray[np.float64], idx: NDArray[np.int64] | None = None
+    ) -> NDArray[np.float64]:
+        """Model-frame vertices ``s_bar + S su + A au``, shape ``(N, 3)`` (or ``(len(idx), 3)``)."""
+        if idx is None:
+            return self.mean + self.shape_basis @ su + self.au_basis @ au
+        return self.mean[idx] + self.shape_basis[idx] @ su + self.au_basis[idx] @ au
+
+    def project(
+        self, theta: NDArray[np.float64], idx: NDArray[np.int64] | None = None
+    ) -> NDArray[np.float64]:
+        """Project the face of ``theta`` (27,) to image pixels, shape ``(N, 2)``."""
+        v = self.vertices(theta[SU], theta[AU], idx)
+        return project_points(v, theta[:N_POSE])
+
+
+def project_points(v: NDArray[np.float64], pose: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Weak-perspective projection of model points ``(K, 3)`` with pose ``(6,)``."""
+    rx, ry, rz, tx, ty, s = pose
+    rot = rotation_matrix(rx, ry, rz)
+    xy = v @ rot[:2].T
+    out = np.empty((v.shape[0], 2))
+    out[:, 0] = s * xy[:, 0] + tx
+    out[:, 1] = -s * xy[:, 1] + ty
+    return out
