@@ -13,7 +13,8 @@ is the same whatever the colour space, and no colour conversion runs per frame.
 Training pixels (:func:`skin_training_pixels`) are the UCI Skin Segmentation pixels plus skin
 sampled inside the cheek and nose polygons of annotated iBUG-68 faces (HELEN train crops), and
 non-skin from the same crops away from the face. Fitted models are derived artefacts: they live
-under :func:`service.settings.model_dir` and are built on demand (:func:`load_or_fit`).
+under :func:`service.settings.model_dir` and are built on demand
+(:func:`service.core.detect.load_skin_model`).
 """
 
 from __future__ import annotations
@@ -38,7 +39,9 @@ __all__ = [
     "lut_index",
     "skin_training_pixels",
     "read_pts",
-    "load_or_fit",
+    "default_model_path",
+    "face_skin_pixels",
+    "uci_pixels",
     "LUT_BITS",
 ]
 
@@ -190,8 +193,8 @@ def fit_gmm(
     n_components: int,
     rng: np.random.Generator,
     *,
-    max_iter: int = 300,
-    tol: float = 1e-7,
+    max_iter: int = 200,
+    tol: float = 1e-5,
     reg: float = 1e-3,
 ) -> Gmm:
     """Fit a full-covariance Gaussian mixture by expectation-maximisation.
@@ -617,45 +620,14 @@ def skin_training_pixels(
             s, ns = face_skin_pixels(img, read_pts(files[i].with_suffix(".pts")), rng, n_per_face)
             skins.append(s)
             nonskins.append(ns)
+        # Balance the classes' sources: as many UCI non-skin pixels as face-background ones,
+        # so the backgrounds of real photos are not outvoted by UCI's random pixels.
+        n_bg = sum(a.shape[0] for a in nonskins[1:])
+        if 0 < n_bg < nonskin.shape[0]:
+            nonskins[0] = nonskin[rng.choice(nonskin.shape[0], n_bg, replace=False)]
     return np.concatenate(skins), np.concatenate(nonskins)
 
 
 def default_model_path(space: ColourSpace | str = ColourSpace.CBCR) -> Path:
-    """Where :func:`load_or_fit` keeps the model for ``space``."""
+    """Where :func:`service.core.detect.load_skin_model` keeps the model for ``space``."""
     return settings.model_dir() / f"skin_{ColourSpace(space)}_v{_FORMAT_VERSION}.npz"
-
-
-def load_or_fit(
-    space: ColourSpace | str = ColourSpace.CBCR,
-    *,
-    path: Path | None = None,
-    seed: int = 0,
-    refit: bool = False,
-) -> SkinModel:
-    """Load the skin model of ``space`` from the model directory, fitting it first if missing.
-
-    The box calibration is not done here (see :func:`service.core.detect.fit_skin_detector`,
-    which also stores the calibrated model).
-
-    Parameters
-    ----------
-    space : ColourSpace or str
-    path : Path, optional
-        Defaults to :func:`default_model_path`.
-    seed : int
-        Seed of the ``np.random.Generator`` used for sampling and EM.
-    refit : bool
-        Fit even if the file exists.
-
-    Returns
-    -------
-    SkinModel
-    """
-    path = default_model_path(space) if path is None else path
-    if path.exists() and not refit:
-        return SkinModel.load(path)
-    rng = np.random.default_rng(seed)
-    skin, nonskin = skin_training_pixels(rng)
-    model = SkinModel.fit(skin, nonskin, rng, space=space)
-    model.save(path)
-    return model
