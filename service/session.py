@@ -1,0 +1,200 @@
+"""One tracking session: the per-connection owner of all frame-to-frame state.
+
+A :class:`TrackingSession` holds the session's tracker (mutable, not thread safe), its MPEG-4
+FBA encoder, the FAPU of the person's neutral face and the counters. Everything else in the
+service is immutable or shared read-only (the trained model). The web layer creates one per
+WebSocket connection or upload, calls it from one thread at a time, and drops it on close.
+
+No web library is imported here: the session is a plain object over arrays, testable alone.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from service.core.types import TrackResult, TrackStatus
+
+__all__ = ["SessionOptions", "SessionFrame", "TrackingSession"]
+
+
+@dataclass(frozen=True)
+class SessionOptions:
+    """Options of one session (validated by the protocol layer before they get here).
+
+    Attributes
+    ----------
+    fps : float
+        Frame rate of the source, written into the FBA stream header.
+    intra_period : int
+        Frames between FBA intra frames.
+    fap_quant : int
+        FBA quantiser scale, 0-31.
+    fap_mask : tuple of int or None
+        FAP numbers to code; ``None``: the encoder's default (the FAPs the tracker moves).
+    calibration : mapping or None
+        A saved person calibration from :meth:`TrackingSession.calibration`.
+    """
+
+    fps: float = 25.0
+    intra_period: int = 25
+    fap_quant: int = 1
+    fap_mask: tuple[int, ...] | None = None
+    calibration: Mapping[str, Any] | None = None
+
+
+@dataclass(frozen=True)
+class SessionFrame:
+    """What one frame produced.
+
+    Attributes
+    ----------
+    result : TrackResult
+    faps : dict of int to int
+        FAP number → value in FAPU (empty while no neutral face is known).
+    chunk : bytes
+        This frame's FBA chunk.
+    intra : bool
+        The chunk is an intra frame.
+    track_ms : float
+        Track + FAP mapping + encode time, milliseconds.
+    """
+
+    result: TrackResult
+    faps: dict[int, int]
+    chunk: bytes
+    intra: bool
+    track_ms: float
+
+
+class TrackingSession:
+    """Tracker + FAP mapper + FBA encoder + counters of one stream.
+
+    Parameters
+    ----------
+    model : ActiveModel
+        The shared, read-only trained model.
+    options : SessionOptions
+
+    Notes
+    -----
+    Not thread safe: call it from one thread at a time (the web layer runs one frame of a
+    session at a time in its pool).
+    """
+
+    def __init__(self, model: Any, options: SessionOptions | None = None) -> None:
+        from service.core.tracker import Tracker, TrackerOptions
+        from service.fap.fba import EncoderOptions, FbaEncoder
+
+        self.options = options or SessionOptions()
+        calibration = dict(self.options.calibration) if self.options.calibration else None
+        self._tracker = Tracker(model, TrackerOptions(), calibration=calibration)
+        enc_kwargs: dict[str, Any] = {
+            "intra_period": self.options.intra_period,
+            "fap_quant": self.options.fap_quant,
+        }
+        if self.options.fap_mask is not None:
+            enc_kwargs["mask"] = self.options.fap_mask
+        self._encoder = FbaEncoder(_encoder_options(EncoderOptions, enc_kwargs, self.options.fps))
+        self._fapu: Any = None
+        self._neutral: NDArray[np.float64] | None = None
+        self._faps: dict[int, int] = {}
+        self._status: TrackStatus | None = None
+        self._force_intra = False
+        self.n_frames = 0
+        self.n_reinits = 0
+        self.n_encoded = 0
+
+    # -- stream ---------------------------------------------------------------------------
+
+    def header(self) -> bytes:
+        """Return the FBA stream header chunk (sent first; skipped when a session resumes)."""
+        return self._encoder.header()
+
+    def end(self) -> bytes:
+        """Return the FBA end chunk (sent last)."""
+        return self._encoder.end()
+
+    def force_intra(self) -> None:
+        """Code the next frame as an intra frame (resume, seek, new listener)."""
+        self._force_intra = True
+
+    def reset(self) -> None:
+        """Forget the face (the tracker re-detects on the next frame); keep the calibration."""
+        self._tracker.reset()
+        self._status = None
+
+    def calibration(self) -> dict[str, Any] | None:
+        """Return the person calibration (JSON-ready), or ``None`` while there is none."""
+        return self._tracker.calibration()
+
+    # -- frames ---------------------------------------------------------------------------
+
+    def track(self, image: NDArray[np.uint8], timestamp_ms: int) -> SessionFrame:
+        """Track one frame, map it to FAPs and code its FBA chunk.
+
+        Parameters
+        ----------
+        image : ndarray of shape (H, W, 3) or (H, W), uint8
+            BGR or grey frame.
+        timestamp_ms : int
+            Capture time; must not go backwards.
+
+        Returns
+        -------
+        SessionFrame
+
+        Raises
+        ------
+        ValueError
+            A timestamp going backwards or an image the tracker refuses; the session's state is
+            unchanged and the next frame can follow.
+        """
+        t0 = time.perf_counter()
+        result = self._tracker.track(image, int(timestamp_ms))
+        if result.status is not TrackStatus.TRACKING and self._status is TrackStatus.TRACKING:
+            self.n_reinits += 1
+        self._status = result.status
+        if result.has_face:
+            faps = self._map_faps(result)
+            if faps is not None:
+                self._faps = faps
+        else:
+            self._faps = {}  # no face: the neutral face (all FAPs zero)
+        intra = self._force_intra or self.n_encoded % self.options.intra_period == 0
+        chunk = self._encoder.encode_frame(self._faps, force_intra=self._force_intra)
+        self._force_intra = False
+        self.n_encoded += 1
+        self.n_frames += 1
+        ms = (time.perf_counter() - t0) * 1000.0
+        return SessionFrame(result, dict(self._faps), chunk, intra, ms)
+
+    def _map_faps(self, result: TrackResult) -> dict[int, int] | None:
+        from service.fap.fapu import faps_from_model, fapu_from_neutral
+
+        neutral = self._tracker.neutral_vertices
+        if neutral is None or result.vertices.shape[0] == 0:
+            return None
+        if self._neutral is None or not np.array_equal(neutral, self._neutral):
+            self._neutral = np.array(neutral, copy=True)
+            self._fapu = fapu_from_neutral(self._neutral)
+        pose = result.pose
+        faps = faps_from_model(
+            self._neutral, result.vertices, pose.rx, pose.ry, pose.rz, self._fapu
+        )
+        return {int(k): int(v) for k, v in faps.items()}
+
+
+def _encoder_options(cls: Any, kwargs: dict[str, Any], fps: float) -> Any:
+    """Build the encoder's options, passing the frame rate under the name it uses."""
+    names: Sequence[str] = getattr(cls, "__dataclass_fields__", {}).keys()  # type: ignore[assignment]
+    for name in ("frame_rate", "fps"):
+        if name in names:
+            kwargs[name] = fps
+            break
+    return cls(**kwargs)

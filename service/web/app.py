@@ -1,0 +1,843 @@
+"""The FastAPI app: ``/v1/track`` WebSocket streaming, ``/v1/track/file`` upload, health, metrics.
+
+Build it with :func:`create_app` (tests, embedding) or let uvicorn call :func:`app_factory`
+(``uvicorn --factory service.web.app:app_factory``, which is what ``facetrack serve`` does). The
+lifespan loads the shared model once per process; each connection owns one
+:class:`~service.session.TrackingSession`, created at the hello and dropped at close. The
+numerical work (decode, track, FAP mapping, FBA coding) runs in a small thread pool, one frame
+of a session at a time, so the event loop only moves bytes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import contextlib
+import json
+import logging
+import tempfile
+import time
+import uuid
+from collections import deque
+from collections.abc import AsyncIterator, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import asynccontextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from fastapi import FastAPI, HTTPException, Request, WebSocket
+from fastapi.responses import JSONResponse, Response, StreamingResponse
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from starlette.websockets import WebSocketDisconnect
+
+from service.session import SessionFrame, SessionOptions, TrackingSession
+
+from .frames import FrameError, FrameSpec, check_payload, decode_payload
+from .metrics import CONTENT_TYPE_LATEST, Metrics
+from .protocol import (
+    PROTOCOL_VERSION,
+    CalibrationReply,
+    CloseCode,
+    Control,
+    EndReply,
+    ErrorCode,
+    ErrorReply,
+    FbaOptions,
+    FrameEncoding,
+    FrameFlag,
+    FrameReply,
+    Hello,
+    Mode,
+    Ready,
+    ResumeState,
+    UploadDone,
+    UploadProgress,
+    unpack_frame,
+)
+from .settings import WebSettings, settings_from_env
+
+__all__ = ["create_app", "app_factory", "load_service_model"]
+
+log = logging.getLogger("facetrack.web")
+
+_IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".pgm", ".ppm", ".tif", ".tiff"})
+
+
+def load_service_model(settings: WebSettings) -> Any:
+    """Load the model the settings name, or the default one (built first if absent)."""
+    from service.core.model import ensure_model, load_model
+
+    if settings.model_path is not None:
+        return load_model(settings.model_path)
+    return ensure_model()
+
+
+class _Gate:
+    """Per-process session count against ``max_sessions`` (a count, not a registry)."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self.n_open = 0
+
+    def try_enter(self) -> bool:
+        if self.n_open >= self.limit:
+            return False
+        self.n_open += 1
+        return True
+
+    def leave(self) -> None:
+        self.n_open -= 1
+
+
+def create_app(settings: WebSettings | None = None, *, model: Any = None) -> FastAPI:
+    """Build the service.
+
+    Parameters
+    ----------
+    settings : WebSettings, optional
+        Limits and knobs; default :func:`settings_from_env` (read now, not at import).
+    model : ActiveModel, optional
+        An already loaded model to share (tests); default: the lifespan loads
+        ``settings.model_path`` or the default model.
+
+    Returns
+    -------
+    FastAPI
+    """
+    settings = settings if settings is not None else settings_from_env()
+    metrics = Metrics()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        pool = ThreadPoolExecutor(settings.compute_threads, thread_name_prefix="facetrack-track")
+        loaded = model
+        if loaded is None:
+            loaded = await asyncio.get_running_loop().run_in_executor(
+                pool, load_service_model, settings
+            )
+        app.state.model = loaded
+        app.state.pool = pool
+        try:
+            yield
+        finally:
+            app.state.model = None
+            pool.shutdown(wait=True, cancel_futures=True)
+
+    app = FastAPI(
+        title="facetrack",
+        version="0.1.0",
+        summary="CANDIDE-3 face tracking with MPEG-4 FBA output",
+        description="WebSocket protocol: see docs/protocol.md (`/v1/track`).",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.metrics = metrics
+    app.state.gate = _Gate(settings.max_sessions)
+    app.state.model = None
+
+    @app.get("/healthz", tags=["health"])
+    async def healthz() -> dict[str, str]:
+        """Liveness: the process answers."""
+        return {"status": "ok"}
+
+    @app.get("/readyz", tags=["health"])
+    async def readyz() -> JSONResponse:
+        """Readiness: the model is loaded and a session slot is free."""
+        gate: _Gate = app.state.gate
+        ready = app.state.model is not None and gate.n_open < gate.limit
+        body = {"ready": ready, "sessions": gate.n_open, "max_sessions": gate.limit}
+        return JSONResponse(body, status_code=200 if ready else 503)
+
+    @app.get("/metrics", tags=["health"])
+    async def get_metrics() -> Response:
+        """Prometheus metrics: sessions, frames, drops, re-initialisations, latencies."""
+        return Response(metrics.render(), media_type=CONTENT_TYPE_LATEST)
+
+    @app.websocket("/v1/track")
+    async def track_ws(ws: WebSocket) -> None:
+        await ws.accept()
+        await _Connection(ws, app).run()
+
+    @app.post(
+        "/v1/track/file",
+        tags=["track"],
+        response_class=StreamingResponse,
+        openapi_extra=_UPLOAD_OPENAPI,
+    )
+    async def track_file(request: Request) -> StreamingResponse:
+        """Track an uploaded video or image sequence; streams NDJSON progress and results.
+
+        Multipart fields: ``files`` (one video, or images in order) and ``options`` (JSON,
+        :class:`UploadOptions`). The response is ``application/x-ndjson``: ``progress`` lines,
+        one ``frame`` line per frame, and a last ``done`` line with the ``.fba`` (base64).
+        """
+        _check_http_key(settings, request)
+        length = int(request.headers.get("content-length") or 0)
+        if length > settings.max_upload_bytes:
+            raise HTTPException(413, f"upload of {length} bytes; limit {settings.max_upload_bytes}")
+        tmp = tempfile.TemporaryDirectory(prefix="facetrack-upload-")
+        try:
+            paths, options = await _save_upload(request, Path(tmp.name), settings)
+        except BaseException:
+            tmp.cleanup()
+            raise
+        metrics.uploads.inc()
+        return StreamingResponse(
+            _upload_stream(app, paths, options, tmp), media_type="application/x-ndjson"
+        )
+
+    return app
+
+
+def app_factory() -> FastAPI:
+    """Uvicorn factory (``--factory``): settings from the environment of the worker."""
+    return create_app(settings_from_env())
+
+
+# --------------------------------------------------------------------------------------------
+# WebSocket sessions
+
+
+@dataclass
+class _Frame:
+    seq: int
+    flags: int
+    timestamp_ms: int
+    payload: bytes
+    t_recv: float
+
+
+class _Closed(Exception):
+    """The session is over; ``code``/``reason`` say how (``code=None``: socket is gone)."""
+
+    def __init__(self, code: int | None, reason: str = "") -> None:
+        super().__init__(reason)
+        self.code = code
+        self.reason = reason
+
+
+class _Connection:
+    """The event-loop side of one WebSocket: receive, buffer, hand frames to the pool, reply."""
+
+    def __init__(self, ws: WebSocket, app: FastAPI) -> None:
+        self.ws = ws
+        self.settings: WebSettings = app.state.settings
+        self.metrics: Metrics = app.state.metrics
+        self.gate: _Gate = app.state.gate
+        self.pool: ThreadPoolExecutor = app.state.pool
+        self.model = app.state.model
+        self.send_lock = asyncio.Lock()
+        self.session: TrackingSession | None = None
+        self.hello: Hello | None = None
+        self.spec: FrameSpec | None = None
+        self.session_id = ""
+        self.n_dropped = 0
+        self.n_frames = 0
+        self.n_errors = 0
+        self.last_seq = -1
+        self.last_ts_in: int | None = None
+        self.last_ts_done: int | None = None
+        self.pending_reset = False
+        self.calibration: dict[str, Any] | None = None
+        # live mode: one slot; lossless mode: a bounded queue (None = end of input)
+        self.slot: _Frame | None = None
+        self.slot_event = asyncio.Event()
+        self.input_done = False
+        self.queue: asyncio.Queue[_Frame | None] = asyncio.Queue(maxsize=self.settings.max_queue)
+
+    # -- sending -------------------------------------------------------------------------
+
+    async def _send(self, text: str, data: bytes | None = None) -> None:
+        """Send a text message (and its binary companion) or raise ``_Closed`` (4009/gone)."""
+        try:
+            async with asyncio.timeout(self.settings.send_timeout_s):
+                async with self.send_lock:
+                    await self.ws.send_text(text)
+                    if data:
+                        await self.ws.send_bytes(data)
+        except TimeoutError:
+            raise _Closed(CloseCode.NOT_READING, "client is not reading replies") from None
+        except (WebSocketDisconnect, RuntimeError, OSError):
+            raise _Closed(None) from None
+
+    async def _error(self, code: ErrorCode, message: str, seq: int | None = None) -> None:
+        self.n_errors += 1
+        self.metrics.frame_errors.labels(code=str(code)).inc()
+        await self._send(ErrorReply(code=code, message=message, seq=seq).model_dump_json())
+
+    async def _close(self, code: int, reason: str) -> None:
+        with contextlib.suppress(Exception):
+            async with asyncio.timeout(1.0):
+                await self.ws.close(code=code, reason=reason.encode()[:120].decode(errors="ignore"))
+
+    # -- lifecycle -----------------------------------------------------------------------
+
+    async def run(self) -> None:
+        """Serve the connection to its end; never raises for the client's misbehaviour."""
+        try:
+            await self._serve()
+        except _Closed as closed:
+            if closed.code is not None:
+                await self._close(closed.code, closed.reason)
+        except Exception:  # a bug: log it, tell the client, keep the server up
+            log.exception("session %s failed", self.session_id)
+            await self._close(CloseCode.INTERNAL_ERROR, "internal error")
+        finally:
+            self.session = None
+            self.slot = None
+
+    async def _serve(self) -> None:
+        hello = await self._receive_hello()
+        if not self.gate.try_enter():
+            self.metrics.sessions_refused.labels(reason="busy").inc()
+            raise _Closed(CloseCode.TRY_AGAIN_LATER, f"server has {self.gate.limit} sessions")
+        self.metrics.sessions_active.inc()
+        self.metrics.sessions_total.labels(mode=str(hello.mode)).inc()
+        try:
+            await self._start(hello)
+            await self._stream(hello)
+        finally:
+            self.gate.leave()
+            self.metrics.sessions_active.dec()
+
+    async def _receive_hello(self) -> Hello:
+        s = self.settings
+        try:
+            async with asyncio.timeout(s.idle_timeout_s):
+                msg = await self.ws.receive()
+        except TimeoutError:
+            raise _Closed(CloseCode.IDLE_TIMEOUT, "no hello received") from None
+        if msg["type"] == "websocket.disconnect":
+            raise _Closed(None)
+        if msg.get("text") is None:
+            self.metrics.sessions_refused.labels(reason="frame_before_hello").inc()
+            raise _Closed(CloseCode.FRAME_BEFORE_HELLO, "the first message must be the JSON hello")
+        try:
+            hello = Hello.model_validate_json(msg["text"])
+        except ValidationError as exc:
+            detail = "; ".join(
+                f"{'.'.join(str(p) for p in e['loc']) or 'hello'}: {e['msg']}" for e in exc.errors()
+            )
+            await self._refuse(CloseCode.BAD_HELLO, f"bad hello: {detail}", "bad_hello")
+        if hello.protocol != PROTOCOL_VERSION:
+            await self._refuse(
+                CloseCode.UNSUPPORTED_VERSION,
+                f"protocol {hello.protocol} not supported; this server speaks {PROTOCOL_VERSION}",
+                "version",
+            )
+        if s.api_keys and hello.api_key not in s.api_keys:
+            await self._refuse(CloseCode.UNAUTHORIZED, "missing or unknown api_key", "unauthorized")
+        f = hello.frame
+        raw = f.encoding in (FrameEncoding.GREY, FrameEncoding.BGR)
+        if raw and (f.width is None or f.height is None):
+            await self._refuse(
+                CloseCode.BAD_HELLO,
+                f"bad hello: frame.width and frame.height are required for {f.encoding}",
+                "bad_hello",
+            )
+        if (f.width is None) != (f.height is None):
+            await self._refuse(
+                CloseCode.BAD_HELLO,
+                "bad hello: give both frame.width and frame.height",
+                "bad_hello",
+            )
+        if f.width is not None and f.height is not None and f.width * f.height > s.max_pixels:
+            await self._refuse(
+                CloseCode.BAD_HELLO,
+                f"bad hello: {f.width}x{f.height} exceeds max_pixels {s.max_pixels}",
+                "bad_hello",
+            )
+        if hello.fba.mask is not None and any(not 1 <= m <= 68 for m in hello.fba.mask):
+            await self._refuse(
+                CloseCode.BAD_HELLO, "bad hello: fba.mask FAPs are 1-68", "bad_hello"
+            )
+        return hello
+
+    async def _refuse(self, code: CloseCode, reason: str, label: str) -> None:
+        self.metrics.sessions_refused.labels(reason=label).inc()
+        with contextlib.suppress(_Closed):
+            await self._send(json.dumps({"type": "close", "code": int(code), "reason": reason}))
+        raise _Closed(code, reason)
+
+    async def _start(self, hello: Hello) -> None:
+        self.hello = hello
+        self.spec = FrameSpec(
+            hello.frame.encoding, hello.frame.width, hello.frame.height, self.settings.max_pixels
+        )
+        options = session_options(hello.fps, hello.fba, hello.calibration)
+        loop = asyncio.get_running_loop()
+        self.session = await loop.run_in_executor(self.pool, TrackingSession, self.model, options)
+        header = b""
+        if hello.resume is not None:
+            r = hello.resume
+            self.session_id = r.session_id
+            self.n_frames, self.n_dropped, self.last_seq = r.n_frames, r.n_dropped, r.last_seq
+            self.session.force_intra()  # the appended stream must start with an intra frame
+        else:
+            self.session_id = uuid.uuid4().hex
+            header = self.session.header()
+        self.calibration = dict(hello.calibration) if hello.calibration else None
+        fba = header if hello.outputs.fba else b""
+        ready = Ready(
+            session_id=self.session_id,
+            mode=hello.mode,
+            resumed=hello.resume is not None,
+            fba_header_bytes=len(fba),
+            max_message_bytes=self.settings.max_message_bytes,
+            max_pixels=self.settings.max_pixels,
+            max_fps=self.settings.max_fps,
+            max_queue=self.settings.max_queue,
+            idle_timeout_s=self.settings.idle_timeout_s,
+        )
+        await self._send(ready.model_dump_json(), fba)
+
+    async def _stream(self, hello: Hello) -> None:
+        worker = asyncio.create_task(self._process_loop(hello))
+        try:
+            end_code = await self._receive_loop(hello, worker)
+        except BaseException:
+            worker.cancel()
+            with contextlib.suppress(BaseException):
+                await worker
+            raise
+        # input is over: let the worker finish what is queued (lossless) or the slot (live)
+        if hello.mode is Mode.LOSSLESS:
+            await self._put(None, worker)
+        else:
+            self.input_done = True
+            self.slot_event.set()
+        await worker  # re-raises _Closed from the worker
+        assert self.session is not None
+        end = self.session.end()
+        fba = end if hello.outputs.fba else b""
+        reply = EndReply(
+            n_frames=self.n_frames,
+            n_dropped=self.n_dropped,
+            n_errors=self.n_errors,
+            fba_bytes=len(fba),
+        )
+        await self._send(reply.model_dump_json(), fba)
+        raise _Closed(end_code[0], end_code[1])
+
+    async def _put(self, item: _Frame | None, worker: asyncio.Task[None]) -> None:
+        """Queue a lossless frame; while the queue is full, reading stops (backpressure)."""
+        put = asyncio.ensure_future(self.queue.put(item))
+        done, _ = await asyncio.wait({put, worker}, return_when=asyncio.FIRST_COMPLETED)
+        if put not in done:  # the worker died (client not reading, gone): give up
+            put.cancel()
+            await worker  # raises its _Closed
+
+    async def _receive_loop(self, hello: Hello, worker: asyncio.Task[None]) -> tuple[int, str]:
+        """Read messages until the client ends; returns the close code and reason to use."""
+        s = self.settings
+        assert self.spec is not None
+        while True:
+            receive = asyncio.ensure_future(self.ws.receive())
+            done, _ = await asyncio.wait(
+                {receive, worker}, timeout=s.idle_timeout_s, return_when=asyncio.FIRST_COMPLETED
+            )
+            if receive not in done:
+                receive.cancel()
+                with contextlib.suppress(BaseException):
+                    await receive
+                if worker in done:
+                    await worker  # raises the worker's _Closed (or its bug)
+                    raise _Closed(CloseCode.INTERNAL_ERROR, "worker stopped")
+                return CloseCode.IDLE_TIMEOUT, f"nothing received for {s.idle_timeout_s:g} s"
+            msg = receive.result()
+            if msg["type"] == "websocket.disconnect":
+                raise _Closed(None)
+            t_recv = time.perf_counter()
+            data = msg.get("bytes")
+            if data is None:
+                text = msg.get("text") or ""
+                try:
+                    control = Control.model_validate_json(text)
+                except ValidationError:
+                    await self._error(
+                        ErrorCode.EXPECTED_BINARY,
+                        "expected a binary frame or a control message {'type': 'end'|'reset'}",
+                    )
+                    continue
+                if control.type == "end":
+                    return CloseCode.NORMAL, "session ended"
+                self.pending_reset = True
+                continue
+            if len(data) > s.max_message_bytes:
+                raise _Closed(
+                    CloseCode.MESSAGE_TOO_BIG,
+                    f"message of {len(data)} bytes; limit {s.max_message_bytes}",
+                )
+            try:
+                seq, flags, ts, payload = unpack_frame(data)
+            except ValueError as exc:
+                await self._error(ErrorCode.EMPTY_MESSAGE, str(exc))
+                continue
+            if self.last_ts_in is not None and ts < self.last_ts_in:
+                await self._error(
+                    ErrorCode.TIMESTAMP_BACKWARDS,
+                    f"timestamp_ms {ts} is before the previous frame's {self.last_ts_in}",
+                    seq,
+                )
+                continue
+            try:
+                check_payload(self.spec, payload)
+            except FrameError as exc:
+                await self._error(exc.code, str(exc), seq)
+                continue
+            self.last_ts_in = ts
+            if self.pending_reset:
+                flags |= FrameFlag.RESET
+                self.pending_reset = False
+            frame = _Frame(seq, flags, ts, bytes(payload), t_recv)
+            if hello.mode is Mode.LOSSLESS:
+                await self._put(frame, worker)
+            else:
+                if self.slot is not None:
+                    self._drop()
+                self.slot = frame
+                self.slot_event.set()
+
+    def _drop(self) -> None:
+        self.n_dropped += 1
+        self.metrics.drops.inc()
+
+    async def _next_frame(self, hello: Hello) -> _Frame | None:
+        if hello.mode is Mode.LOSSLESS:
+            return await self.queue.get()
+        while self.slot is None:
+            if self.input_done:
+                return None
+            self.slot_event.clear()
+            await self.slot_event.wait()
+        frame, self.slot = self.slot, None
+        return frame
+
+    async def _process_loop(self, hello: Hello) -> None:
+        loop = asyncio.get_running_loop()
+        period = 1.0 / self.settings.max_fps if self.settings.max_fps > 0 else 0.0
+        next_start = 0.0
+        mode = str(hello.mode)
+        while True:
+            if period:  # the per-session frame-rate limit: live drops, lossless slows down
+                wait = next_start - time.perf_counter()
+                if wait > 0:
+                    await asyncio.sleep(wait)
+            frame = await self._next_frame(hello)
+            if frame is None:
+                return
+            next_start = time.perf_counter() + period
+            assert self.session is not None and self.spec is not None
+            try:
+                out = await loop.run_in_executor(
+                    self.pool, _track_frame, self.session, self.spec, frame
+                )
+            except FrameError as exc:
+                await self._error(exc.code, str(exc), frame.seq)
+                continue
+            self.n_frames += 1
+            self.last_seq = frame.seq
+            self.last_ts_done = frame.timestamp_ms
+            m = self.metrics
+            m.frames.labels(mode=mode).inc()
+            m.track_time.observe(out.track_ms / 1000.0)
+            if out.reinit:
+                m.reinits.inc()
+            latency_ms = (time.perf_counter() - frame.t_recv) * 1000.0
+            m.latency.observe(latency_ms / 1000.0)
+            reply = self._reply(hello, frame, out.frame, latency_ms)
+            fba = out.frame.chunk if hello.outputs.fba else b""
+            await self._send(reply, fba)
+            cal = out.calibration
+            if cal is not None and cal != self.calibration:
+                self.calibration = cal
+                await self._send(CalibrationReply(calibration=cal).model_dump_json())
+
+    def _reply(self, hello: Hello, frame: _Frame, sf: SessionFrame, latency_ms: float) -> str:
+        r = sf.result
+        o = hello.outputs
+        d = r.to_json(with_points=o.points) if (o.json_params or o.points) else {}
+        reply = FrameReply(
+            seq=frame.seq,
+            timestamp_ms=frame.timestamp_ms,
+            status=str(r.status),
+            pose=d.get("pose") if o.json_params else None,  # type: ignore[arg-type]
+            action_units=d.get("action_units") if o.json_params else None,  # type: ignore[arg-type]
+            faps={str(k): v for k, v in sf.faps.items()} if (o.json_params or o.fap) else None,
+            error=d.get("error") if o.json_params else None,  # type: ignore[arg-type]
+            n_iters=r.n_iters if o.json_params else None,
+            converged=r.converged if o.json_params else None,
+            points=d.get("points") if o.points else None,  # type: ignore[arg-type]
+            track_ms=round(sf.track_ms, 3),
+            latency_ms=round(latency_ms, 3),
+            n_dropped=self.n_dropped,
+            fba_bytes=len(sf.chunk) if o.fba else 0,
+            intra=sf.intra,
+            resume=ResumeState(
+                session_id=self.session_id,
+                n_frames=self.n_frames,
+                n_dropped=self.n_dropped,
+                last_seq=self.last_seq,
+                last_timestamp_ms=self.last_ts_done,
+            ),
+        )
+        return reply.model_dump_json(exclude_none=True)
+
+
+@dataclass(frozen=True)
+class _Tracked:
+    frame: SessionFrame
+    track_ms: float
+    reinit: bool
+    calibration: dict[str, Any] | None
+
+
+def _track_frame(session: TrackingSession, spec: FrameSpec, frame: _Frame) -> _Tracked:
+    """Pool side: decode, track, map, encode one frame (one call per session at a time)."""
+    t0 = time.perf_counter()
+    image = decode_payload(spec, frame.payload)
+    if frame.flags & FrameFlag.RESET:
+        session.reset()
+    if frame.flags & FrameFlag.INTRA:
+        session.force_intra()
+    n_reinits = session.n_reinits
+    try:
+        out = session.track(image, frame.timestamp_ms)
+    except ValueError as exc:
+        raise FrameError(ErrorCode.BAD_FRAME, f"tracker refused the frame: {exc}") from None
+    ms = (time.perf_counter() - t0) * 1000.0
+    return _Tracked(out, ms, session.n_reinits > n_reinits, session.calibration())
+
+
+def session_options(
+    fps: float, fba: FbaOptions, calibration: dict[str, Any] | None
+) -> SessionOptions:
+    """Turn protocol options into a session's options (the one place that does)."""
+    return SessionOptions(
+        fps=fps,
+        intra_period=fba.intra_period,
+        fap_quant=fba.fap_quant,
+        fap_mask=tuple(fba.mask) if fba.mask is not None else None,
+        calibration=calibration,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# HTTP upload
+
+
+class UploadOptions(BaseModel):
+    """The ``options`` form field of ``POST /v1/track/file`` (JSON)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    fps: float | None = Field(
+        default=None, gt=0, le=240, description="Frame rate (default: the video's, or 25)."
+    )
+    fba: FbaOptions = Field(default_factory=FbaOptions)
+    calibration: dict[str, Any] | None = None
+    points: bool = Field(default=False, description="Include the projected mesh points.")
+    max_frames: int | None = Field(default=None, ge=1, description="Track at most this many.")
+
+
+_UPLOAD_OPENAPI: dict[str, Any] = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["files"],
+                    "properties": {
+                        "files": {
+                            "type": "array",
+                            "items": {"type": "string", "format": "binary"},
+                            "description": "One video file, or images in frame order.",
+                        },
+                        "options": {"type": "string", "description": "UploadOptions as JSON."},
+                    },
+                }
+            }
+        },
+    },
+    "responses": {
+        "200": {"description": "NDJSON: progress, frame, done lines (see docs/protocol.md)."}
+    },
+}
+
+
+def _check_http_key(settings: WebSettings, request: Request) -> None:
+    if not settings.api_keys:
+        return
+    key = request.headers.get("x-api-key")
+    auth = request.headers.get("authorization", "")
+    if key is None and auth.lower().startswith("bearer "):
+        key = auth[7:].strip()
+    if key not in settings.api_keys:
+        raise HTTPException(401, "missing or unknown API key (X-API-Key header)")
+
+
+async def _save_upload(
+    request: Request, folder: Path, settings: WebSettings
+) -> tuple[list[Path], UploadOptions]:
+    """Write the uploaded files to ``folder``; returns their paths (in order) and options."""
+    paths: list[Path] = []
+    total = 0
+    async with request.form(max_files=settings.max_upload_frames) as form:
+        raw_options = form.get("options")
+        try:
+            options = UploadOptions.model_validate_json(
+                raw_options if isinstance(raw_options, str) and raw_options else "{}"
+            )
+        except ValidationError as exc:
+            raise HTTPException(422, f"bad options: {exc.errors()}") from None
+        for i, item in enumerate(form.getlist("files")):
+            if isinstance(item, str):
+                raise HTTPException(422, "files must be file parts")
+            suffix = Path(item.filename or "").suffix.lower() or ".bin"
+            path = folder / f"{i:06d}{suffix}"
+            with path.open("wb") as out:
+                while chunk := await item.read(1 << 20):
+                    total += len(chunk)
+                    if total > settings.max_upload_bytes:
+                        raise HTTPException(413, f"upload over {settings.max_upload_bytes} bytes")
+                    out.write(chunk)
+            paths.append(path)
+    if not paths:
+        raise HTTPException(422, "no files uploaded (multipart field 'files')")
+    return paths, options
+
+
+def _frames_of(
+    paths: list[Path], max_pixels: int
+) -> tuple[Iterator[np.ndarray | FrameError], int | None, float]:
+    """Frames of an upload: ``(iterator of BGR images, count or None, fps or 0)``."""
+    images = [p for p in paths if p.suffix in _IMAGE_SUFFIXES]
+    if len(paths) == 1 and not images:
+        cap = cv2.VideoCapture(str(paths[0]))
+        if not cap.isOpened():
+            raise ValueError("the uploaded file is not a video OpenCV can read")
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or None
+        fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+        w = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+        h = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        if w * h > max_pixels:
+            cap.release()
+            raise ValueError(f"video is {w}x{h}; max_pixels is {max_pixels}")
+
+        def video() -> Iterator[np.ndarray | FrameError]:
+            try:
+                while True:
+                    ok, img = cap.read()
+                    if not ok:
+                        return
+                    yield img
+            finally:
+                cap.release()
+
+        return video(), n, fps
+    if len(images) != len(paths):
+        raise ValueError("upload one video, or only image files (.jpg, .png, ...)")
+
+    def stills() -> Iterator[np.ndarray | FrameError]:
+        for p in images:
+            data = p.read_bytes()
+            enc = FrameEncoding.PNG if data[:4] == b"\x89PNG" else FrameEncoding.JPEG
+            try:
+                if enc is FrameEncoding.JPEG and data[:2] != b"\xff\xd8":
+                    img = cv2.imread(str(p), cv2.IMREAD_COLOR)  # bmp, pgm, tiff
+                    if img is None or img.shape[0] * img.shape[1] > max_pixels:
+                        raise FrameError(ErrorCode.UNDECODABLE, "not readable within max_pixels")
+                    yield img
+                else:
+                    yield decode_payload(FrameSpec(enc, None, None, max_pixels), data)
+            except FrameError as exc:  # one bad image does not end the upload
+                yield FrameError(exc.code, f"{p.name}: {exc}")
+
+    return stills(), len(images), 0.0
+
+
+async def _upload_stream(
+    app: FastAPI, paths: list[Path], options: UploadOptions, tmp: tempfile.TemporaryDirectory[str]
+) -> AsyncIterator[bytes]:
+    settings: WebSettings = app.state.settings
+    pool: ThreadPoolExecutor = app.state.pool
+    metrics: Metrics = app.state.metrics
+    loop = asyncio.get_running_loop()
+    frames: Iterator[np.ndarray | FrameError] | None = None
+    try:
+        try:
+            frames, n_total, video_fps = await loop.run_in_executor(
+                pool, _frames_of, paths, settings.max_pixels
+            )
+        except (ValueError, FrameError) as exc:
+            yield _line({"type": "error", "code": "bad_upload", "message": str(exc)})
+            return
+        fps = options.fps or video_fps or 25.0
+        limit = min(options.max_frames or settings.max_upload_frames, settings.max_upload_frames)
+        if n_total is not None:
+            n_total = min(n_total, limit)
+        opts = session_options(fps, options.fba, options.calibration)
+        session = await loop.run_in_executor(pool, TrackingSession, app.state.model, opts)
+        chunks: deque[bytes] = deque([session.header()])
+        yield _line(UploadProgress(n_done=0, n_total=n_total).model_dump())
+        last_progress = time.perf_counter()
+        i = 0
+        while i < limit:
+            try:
+                step = await loop.run_in_executor(pool, _upload_step, frames, session, i, fps)
+            except (ValueError, FrameError) as exc:
+                yield _line({"type": "error", "code": "bad_frame", "seq": i, "message": str(exc)})
+                i += 1
+                continue
+            if step is None:
+                break
+            metrics.frames.labels(mode="upload").inc()
+            chunks.append(step.chunk)
+            d = step.result.to_json(with_points=options.points)
+            d.update(
+                type="frame",
+                seq=i,
+                faps={str(k): v for k, v in step.faps.items()},
+                fba_bytes=len(step.chunk),
+                intra=step.intra,
+                track_ms=round(step.track_ms, 3),
+            )
+            yield _line(d)
+            i += 1
+            if time.perf_counter() - last_progress > 0.5:
+                last_progress = time.perf_counter()
+                yield _line(UploadProgress(n_done=i, n_total=n_total).model_dump())
+        chunks.append(session.end())
+        yield _line(UploadProgress(n_done=i, n_total=n_total).model_dump())
+        done = UploadDone(
+            n_frames=i,
+            fps=fps,
+            fba_base64=base64.b64encode(b"".join(chunks)).decode("ascii"),
+            calibration=session.calibration(),
+        )
+        yield _line(done.model_dump())
+    finally:
+        close = getattr(frames, "close", None)
+        if close is not None:
+            with contextlib.suppress(Exception):
+                await loop.run_in_executor(pool, close)  # releases the VideoCapture
+        tmp.cleanup()
+
+
+def _upload_step(
+    frames: Iterator[np.ndarray | FrameError], session: TrackingSession, i: int, fps: float
+) -> SessionFrame | None:
+    img = next(frames, None)
+    if img is None:
+        return None
+    if isinstance(img, FrameError):
+        raise img
+    return session.track(img, int(round(i * 1000.0 / fps)))
+
+
+def _line(obj: dict[str, Any]) -> bytes:
+    return (json.dumps(obj, separators=(",", ":")) + "\n").encode()

@@ -1,0 +1,66 @@
+"""``facetrack serve``: build the default model if absent, then run the service under uvicorn."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+
+from .settings import settings_from_env
+
+__all__ = ["register"]
+
+
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add the ``serve`` subcommand to the ``facetrack`` parser."""
+    p = subparsers.add_parser(
+        "serve",
+        help="run the tracking service (WebSocket /v1/track, HTTP /v1/track/file)",
+        description="Run the tracking service. Limits come from FACETRACK_* environment "
+        "variables (see docs/protocol.md); the options below override the matching ones.",
+    )
+    p.add_argument("--host", help="listen address (FACETRACK_HOST, default 127.0.0.1)")
+    p.add_argument("--port", type=int, help="listen port (FACETRACK_PORT, default 8000)")
+    p.add_argument("--workers", type=int, help="worker processes (FACETRACK_WORKERS, default 2)")
+    p.add_argument("--model", help="trained model to serve (FACETRACK_MODEL_PATH)")
+    p.add_argument("--log-level", default="info", help="uvicorn log level (default info)")
+    p.set_defaults(func=_serve)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import uvicorn
+    from service.core.model import ensure_model, load_model
+
+    overrides = {
+        "host": args.host,
+        "port": args.port,
+        "workers": args.workers,
+        "model_path": args.model,
+    }
+    for name, value in overrides.items():
+        if value is not None:
+            os.environ[f"FACETRACK_{name.upper()}"] = str(value)  # the workers read these
+    settings = settings_from_env()
+    # Build (or check) the model once here, so workers only load it.
+    if settings.model_path is not None:
+        load_model(settings.model_path)
+    else:
+        ensure_model(progress=lambda msg: print(f"facetrack serve: {msg}", file=sys.stderr))
+    if settings.workers > 1:
+        # One compute thread per worker process; keep BLAS/OpenMP from oversubscribing cores.
+        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(var, "1")
+        if not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
+            os.environ["PROMETHEUS_MULTIPROC_DIR"] = tempfile.mkdtemp(prefix="facetrack-prom-")
+    uvicorn.run(
+        "service.web.app:app_factory",
+        factory=True,
+        host=settings.host,
+        port=settings.port,
+        workers=settings.workers,
+        ws_max_size=settings.max_message_bytes,
+        log_level=args.log_level,
+        timeout_graceful_shutdown=5,
+    )
+    return 0

@@ -1,0 +1,126 @@
+"""Settings of the web service, built from ``FACETRACK_*`` environment variables on request.
+
+Nothing is read at import time: :func:`settings_from_env` is called by the app factory (or a
+test builds :class:`WebSettings` directly and passes it to ``create_app``).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+__all__ = ["WebSettings", "settings_from_env"]
+
+
+@dataclass(frozen=True)
+class WebSettings:
+    """Limits and knobs of the tracking service (one per process, immutable).
+
+    Each field ``name`` is read from the environment variable ``FACETRACK_<NAME>``.
+
+    Attributes
+    ----------
+    api_keys : frozenset of str
+        Accepted API keys (comma separated in the environment); empty: no key needed.
+    max_message_bytes : int
+        Largest WebSocket message; a larger one closes the socket with 1009.
+    max_pixels : int
+        Largest ``width * height`` of a frame, checked from the image header before decoding.
+    max_sessions : int
+        WebSocket sessions per worker process; more get close 1013.
+    max_fps : float
+        Frames per second processed per session (0: unlimited). Live mode drops the excess,
+        lossless mode slows the client down.
+    max_queue : int
+        Lossless mode: frames buffered per session before the server stops reading.
+    idle_timeout_s : float
+        A session that receives nothing for this long is closed with 4008.
+    send_timeout_s : float
+        A reply that cannot be written for this long (the client stopped reading) closes the
+        session with 4009.
+    compute_threads : int
+        Threads per worker process that run decode + track + encode off the event loop.
+    max_upload_bytes : int
+        Largest HTTP upload (all files together).
+    max_upload_frames : int
+        Most frames tracked from one upload.
+    model_path : Path or None
+        A trained model to load; ``None``: the default model (built if absent).
+    workers : int
+        Worker processes started by ``facetrack serve``.
+    host, port : str, int
+        Where ``facetrack serve`` listens.
+    """
+
+    api_keys: frozenset[str] = field(default_factory=frozenset)
+    max_message_bytes: int = 4 * 1024 * 1024
+    max_pixels: int = 3840 * 2160
+    max_sessions: int = 64
+    max_fps: float = 60.0
+    max_queue: int = 8
+    idle_timeout_s: float = 30.0
+    send_timeout_s: float = 10.0
+    compute_threads: int = 1
+    max_upload_bytes: int = 512 * 1024 * 1024
+    max_upload_frames: int = 100_000
+    model_path: Path | None = None
+    workers: int = 2
+    host: str = "127.0.0.1"
+    port: int = 8000
+
+    def __post_init__(self) -> None:
+        for name in (
+            "max_message_bytes",
+            "max_pixels",
+            "max_sessions",
+            "max_queue",
+            "compute_threads",
+            "max_upload_bytes",
+            "max_upload_frames",
+            "workers",
+        ):
+            if getattr(self, name) < 1:
+                raise ValueError(f"FACETRACK_{name.upper()} must be at least 1")
+        for name in ("idle_timeout_s", "send_timeout_s"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"FACETRACK_{name.upper()} must be positive")
+        if self.max_fps < 0:
+            raise ValueError("FACETRACK_MAX_FPS must be 0 (unlimited) or positive")
+
+
+def settings_from_env(environ: Mapping[str, str] | None = None) -> WebSettings:
+    """Build :class:`WebSettings` from ``FACETRACK_*`` variables (defaults for the rest).
+
+    Parameters
+    ----------
+    environ : mapping, optional
+        The environment to read; default ``os.environ``.
+
+    Raises
+    ------
+    ValueError
+        A variable does not parse or is out of range; the message names it.
+    """
+    env = os.environ if environ is None else environ
+    kwargs: dict[str, object] = {}
+    for f in fields(WebSettings):
+        key = f"FACETRACK_{f.name.upper()}"
+        raw = env.get(key)
+        if raw is None or raw == "":
+            continue
+        try:
+            if f.name == "api_keys":
+                kwargs[f.name] = frozenset(k.strip() for k in raw.split(",") if k.strip())
+            elif f.name == "model_path":
+                kwargs[f.name] = Path(raw)
+            elif f.name == "host":
+                kwargs[f.name] = raw
+            elif f.name.endswith("_s") or f.name == "max_fps":
+                kwargs[f.name] = float(raw)
+            else:
+                kwargs[f.name] = int(raw)
+        except ValueError as exc:
+            raise ValueError(f"{key}={raw!r}: {exc}") from None
+    return WebSettings(**kwargs)  # type: ignore[arg-type]
