@@ -11,7 +11,7 @@ No web library is imported here: the session is a plain object over arrays, test
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -31,10 +31,10 @@ class SessionOptions:
     ----------
     fps : float
         Frame rate of the source, written into the FBA stream header.
-    intra_period : int
-        Frames between FBA intra frames.
-    fap_quant : int
-        FBA quantiser scale, 0-31.
+    intra_period : int or None
+        Frames between FBA intra frames (None: the encoder's default).
+    fap_quant : int or None
+        FBA quantiser scale, 0-31 (None: the encoder's default).
     fap_mask : tuple of int or None
         FAP numbers to code; ``None``: the encoder's default (the FAPs the tracker moves).
     calibration : mapping or None
@@ -42,8 +42,8 @@ class SessionOptions:
     """
 
     fps: float = 25.0
-    intra_period: int = 25
-    fap_quant: int = 1
+    intra_period: int | None = None
+    fap_quant: int | None = None
     fap_mask: tuple[int, ...] | None = None
     calibration: Mapping[str, Any] | None = None
 
@@ -61,6 +61,10 @@ class SessionFrame:
         This frame's FBA chunk.
     intra : bool
         The chunk is an intra frame.
+    tail : bytes
+        One byte: the bits the encoder still holds after this chunk, completed by MPEG-4
+        stuffing. A client whose connection drops appends it to close its file at this frame
+        (then the end code ``00 00 01 B1``, or a resumed stream).
     track_ms : float
         Track + FAP mapping + encode time, milliseconds.
     """
@@ -69,6 +73,7 @@ class SessionFrame:
     faps: dict[int, int]
     chunk: bytes
     intra: bool
+    tail: bytes
     track_ms: float
 
 
@@ -91,16 +96,21 @@ class TrackingSession:
         from service.core.tracker import Tracker, TrackerOptions
         from service.fap.fba import EncoderOptions, FbaEncoder
 
-        self.options = options or SessionOptions()
-        calibration = dict(self.options.calibration) if self.options.calibration else None
+        self.options = opts = options or SessionOptions()
+        calibration = dict(opts.calibration) if opts.calibration else None
         self._tracker = Tracker(model, TrackerOptions(), calibration=calibration)
-        enc_kwargs: dict[str, Any] = {
-            "intra_period": self.options.intra_period,
-            "fap_quant": self.options.fap_quant,
+        enc: dict[str, Any] = {
+            "frame_rate": max(1, round(opts.fps * 16)) / 16,  # the stream codes 1/16 fps
+            "plane_start_codes": "intra",  # resume splices rely on the intra start codes
         }
-        if self.options.fap_mask is not None:
-            enc_kwargs["mask"] = self.options.fap_mask
-        self._encoder = FbaEncoder(_encoder_options(EncoderOptions, enc_kwargs, self.options.fps))
+        if opts.intra_period is not None:
+            enc["intra_period"] = opts.intra_period
+        if opts.fap_quant is not None:
+            enc["fap_quant"] = opts.fap_quant
+        if opts.fap_mask is not None:
+            enc["mask"] = opts.fap_mask
+        self._encoder = FbaEncoder(EncoderOptions(**enc))
+        self._resuming = False
         self._fapu: Any = None
         self._neutral: NDArray[np.float64] | None = None
         self._faps: dict[int, int] = {}
@@ -113,8 +123,22 @@ class TrackingSession:
     # -- stream ---------------------------------------------------------------------------
 
     def header(self) -> bytes:
-        """Return the FBA stream header chunk (sent first; skipped when a session resumes)."""
+        """Start the FBA stream; returns its header chunk (sent first)."""
+        self._resuming = False
         return self._encoder.header()
+
+    def resume(self) -> None:
+        """Start the FBA stream as the continuation of a stream the client already holds.
+
+        The client's file ends with a frame chunk followed by the ``tail`` byte of that frame
+        (:attr:`SessionFrame.tail`), i.e. byte aligned after MPEG-4 stuffing. The next chunk
+        therefore starts directly with the plane start code of an intra frame (the stuffing
+        byte a new stream would put before it is left out), so the appended file decodes as
+        one stream.
+        """
+        self._encoder.header()  # the client's file already has the header
+        self._encoder.force_intra()
+        self._resuming = True
 
     def end(self) -> bytes:
         """Return the FBA end chunk (sent last)."""
@@ -166,13 +190,19 @@ class TrackingSession:
                 self._faps = faps
         else:
             self._faps = {}  # no face: the neutral face (all FAPs zero)
-        intra = self._force_intra or self.n_encoded % self.options.intra_period == 0
         chunk = self._encoder.encode_frame(self._faps, force_intra=self._force_intra)
         self._force_intra = False
+        if self._resuming:
+            if chunk[:5] != _STUFFED_PLANE_START:
+                raise RuntimeError("FBA encoder did not start the resumed stream intra")
+            chunk = chunk[1:]
+            self._resuming = False
+        recon = self._encoder.reconstruction
+        intra = bool(recon.is_intra) if recon is not None else False
         self.n_encoded += 1
         self.n_frames += 1
         ms = (time.perf_counter() - t0) * 1000.0
-        return SessionFrame(result, dict(self._faps), chunk, intra, ms)
+        return SessionFrame(result, dict(self._faps), chunk, intra, _tail(self._encoder), ms)
 
     def _map_faps(self, result: TrackResult) -> dict[int, int] | None:
         from service.fap.fapu import faps_from_model, fapu_from_neutral
@@ -190,11 +220,19 @@ class TrackingSession:
         return {int(k): int(v) for k, v in faps.items()}
 
 
-def _encoder_options(cls: Any, kwargs: dict[str, Any], fps: float) -> Any:
-    """Build the encoder's options, passing the frame rate under the name it uses."""
-    names: Sequence[str] = getattr(cls, "__dataclass_fields__", {}).keys()  # type: ignore[assignment]
-    for name in ("frame_rate", "fps"):
-        if name in names:
-            kwargs[name] = fps
-            break
-    return cls(**kwargs)
+#: Stuffing at an aligned position (0x7F) followed by ``fba_object_plane_start_code``.
+_STUFFED_PLANE_START = b"\x7f\x00\x00\x01\xbb"
+
+
+def _tail(encoder: Any) -> bytes:
+    """Return the encoder's pending bits completed by stuffing (0x7F when aligned).
+
+    Equal to ``copy.deepcopy(encoder).end()[:-4]`` (tested), without the 5 ms deep copy. It
+    reads the bit writer's accumulator, because FbaEncoder has no public accessor for it.
+    """
+    writer = encoder._writer
+    n_acc, acc = int(writer.n_acc), int(writer.acc)
+    if n_acc == 0:
+        return b"\x7f"
+    pad = 8 - n_acc  # a 0 then pad - 1 ones
+    return bytes([((acc << pad) | ((1 << (pad - 1)) - 1)) & 0xFF])

@@ -375,7 +375,7 @@ class _Connection:
             r = hello.resume
             self.session_id = r.session_id
             self.n_frames, self.n_dropped, self.last_seq = r.n_frames, r.n_dropped, r.last_seq
-            self.session.force_intra()  # the appended stream must start with an intra frame
+            self.session.resume()  # no header; the first chunk continues the client's file
         else:
             self.session_id = uuid.uuid4().hex
             header = self.session.header()
@@ -575,6 +575,7 @@ class _Connection:
             latency_ms=round(latency_ms, 3),
             n_dropped=self.n_dropped,
             fba_bytes=len(sf.chunk) if o.fba else 0,
+            fba_tail=sf.tail.hex() if o.fba else "",
             intra=sf.intra,
             resume=ResumeState(
                 session_id=self.session_id,

@@ -30,6 +30,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
 def _serve(args: argparse.Namespace) -> int:
     import uvicorn
+
     from service.core.model import ensure_model, load_model
 
     overrides = {

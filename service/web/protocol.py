@@ -160,8 +160,12 @@ class Outputs(_Model):
 class FbaOptions(_Model):
     """Options of the session's MPEG-4 FBA encoder."""
 
-    intra_period: int = Field(default=25, ge=1, le=1000, description="Frames between intra frames.")
-    fap_quant: int = Field(default=1, ge=0, le=31, description="FAP quantiser scale.")
+    intra_period: int | None = Field(
+        default=None, ge=1, le=100000, description="Most frames between intra frames (250)."
+    )
+    fap_quant: int | None = Field(
+        default=None, ge=0, le=31, description="FAP quantiser scale 0-31 (8; 0: lossless)."
+    )
     mask: list[int] | None = Field(
         default=None,
         description="FAP numbers (1-68) to send; default: every FAP the tracker moves.",
@@ -243,6 +247,11 @@ class FrameReply(_Model):
     latency_ms: float = Field(description="Frame received → reply queued, milliseconds.")
     n_dropped: int = Field(description="Frames dropped in this session so far (live mode).")
     fba_bytes: int = Field(description="Length of the binary FBA chunk that follows (0: none).")
+    fba_tail: str = Field(
+        default="",
+        description="Hex of the one byte that closes the stream after this chunk (the "
+        "encoder's pending bits + stuffing); append it before a resumed stream or the end code.",
+    )
     intra: bool = Field(description="The FBA chunk is an intra frame.")
     resume: ResumeState
 
