@@ -1,0 +1,327 @@
+"""WebSocket protocol at unit level (Starlette TestClient, in-process)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from starlette.websockets import WebSocketDisconnect
+
+from service.fap.fba import decode
+from service.web.protocol import CloseCode, FrameFlag
+
+from .helpers import frame, hello, jpeg_header, open_session, png_header, recv_reply
+
+URL = "/v1/track"
+
+
+def test_lossless_session_round_trip(app_factory, jpegs):
+    with TestClient(app_factory()) as c, c.websocket_connect(URL) as ws:
+        ws.send_text(hello(outputs={"json": True, "fba": True, "points": True}))
+        ready = ws.receive_json()
+        assert ready["type"] == "ready" and ready["mode"] == "lossless" and not ready["resumed"]
+        stream = ws.receive_bytes()
+        for i, jpg in enumerate(jpegs[:10]):
+            ws.send_bytes(frame(i, i * 40, jpg))
+        replies = []
+        for _ in range(10):
+            msg, chunk = recv_reply(ws)
+            assert msg["type"] == "frame", msg
+            assert len(chunk) == msg["fba_bytes"]
+            stream += chunk
+            replies.append(msg)
+        ws.send_text(json.dumps({"type": "end"}))
+        end = ws.receive_json()
+        while end["type"] == "calibration":
+            end = ws.receive_json()
+        assert end == {"type": "end", "n_frames": 10, "n_dropped": 0, "n_errors": 0,
+                       "fba_bytes": end["fba_bytes"]}
+        stream += ws.receive_bytes()
+        with pytest.raises(WebSocketDisconnect) as exc:
+            ws.receive_text()
+        assert exc.value.code == CloseCode.NORMAL
+    assert [r["seq"] for r in replies] == list(range(10))
+    assert [r["timestamp_ms"] for r in replies] == [i * 40 for i in range(10)]
+    r = replies[-1]
+    assert set(r["pose"]) == {"rx", "ry", "rz", "tx", "ty", "scale"}
+    assert len(r["points"]) == 113
+    assert r["resume"]["n_frames"] == 10 and r["resume"]["last_seq"] == 9
+    assert replies[0]["intra"]
+    frames = decode(stream)
+    assert len(frames) == 10
+
+
+def test_outputs_can_be_trimmed(app_factory, jpegs):
+    with TestClient(app_factory()) as c, c.websocket_connect(URL) as ws:
+        ready = open_session(ws, outputs={"json": False, "fba": False})
+        assert ready["fba_header_bytes"] == 0
+        ws.send_bytes(frame(0, 0, jpegs[0]))
+        msg, chunk = recv_reply(ws)
+        assert chunk == b"" and msg["fba_bytes"] == 0
+        assert "pose" not in msg and "points" not in msg and "status" in msg
+
+
+def test_raw_grey_and_bgr_frames(app_factory, clip_frames):
+    img = clip_frames[0]
+    h, w = img.shape[:2]
+    with TestClient(app_factory()) as c:
+        for enc, payload in (("bgr", img.tobytes()), ("grey", img[:, :, 1].copy().tobytes())):
+            with c.websocket_connect(URL) as ws:
+                open_session(ws, frame={"encoding": enc, "width": w, "height": h})
+                ws.send_bytes(frame(0, 0, payload))
+                msg, _ = recv_reply(ws)
+                assert msg["type"] == "frame", msg
+
+
+def test_png_frames(app_factory, clip_frames):
+    import cv2
+
+    png = cv2.imencode(".png", clip_frames[0])[1].tobytes()
+    with TestClient(app_factory()) as c, c.websocket_connect(URL) as ws:
+        open_session(ws, frame={"encoding": "png"})
+        ws.send_bytes(frame(0, 0, png))
+        assert recv_reply(ws)[0]["type"] == "frame"
+
+
+def test_reset_control_and_flag(app_factory, jpegs):
+    with TestClient(app_factory()) as c, c.websocket_connect(URL) as ws:
+        open_session(ws)
+        ws.send_bytes(frame(0, 0, jpegs[0]))
+        assert recv_reply(ws)[0]["type"] == "frame"
+        ws.send_text(json.dumps({"type": "reset"}))
+        ws.send_bytes(frame(1, 40, jpegs[1], FrameFlag.INTRA))
+        msg, _ = recv_reply(ws)
+        assert msg["type"] == "frame" and msg["intra"]
+
+
+# ---------------------------------------------------------------- bad input matrix
+
+
+def _expect_error_then_recover(ws, jpegs, code: str) -> None:
+    msg, _ = recv_reply(ws)
+    assert msg["type"] == "error" and msg["code"] == code, msg
+    ws.send_bytes(frame(100, 10_000, jpegs[0]))
+    ok, _ = recv_reply(ws)
+    assert ok["type"] == "frame" and ok["seq"] == 100, ok
+
+
+@pytest.mark.parametrize(
+    ("payload", "code"),
+    [
+        (b"", "empty_message"),  # an empty message
+        (b"\x00" * 7, "empty_message"),  # shorter than the frame header
+    ],
+)
+def test_empty_or_short_message(app_factory, jpegs, payload, code):
+    with TestClient(app_factory()) as c, c.websocket_connect(URL) as ws:
+        open_session(ws)
+        ws.send_bytes(payload)
+        _expect_error_then_recover(ws, jpegs, code)
+
+
+def test_header_without_image(app_factory, jpegs):
+    with TestClient(app_factory()) as c, c.websocket_connect(URL) as ws:
+        open_session(ws)
+        ws.send_bytes(frame(1, 0, b""))
+        _expect_error_then_recover(ws, jpegs, "empty_message")
+
+
+def test_truncated_jpeg(app_factory, jpegs):
+    with TestClient(app_factory()) as c, c.websocket_connect(URL) as ws:
+        open_session(ws)
+        ws.send_bytes(frame(1, 0, jpegs[0][: len(jpegs[0]) // 2]))
+        _expect_error_then_recover(ws, jpegs, "undecodable")
+
+
+def test_garbage_bytes(app_factory, jpegs):
+    rng = np.random.default_rng(5)
+    with TestClient(app_factory()) as c, c.websocket_connect(URL) as ws:
+        open_session(ws)
+        ws.send_bytes(frame(1, 0, rng.integers(0, 256, 5000, dtype=np.uint8).tobytes()))
+        _expect_error_then_recover(ws, jpegs, "bad_header")
+
+
+def test_corrupt_jpeg_body(app_factory, jpegs):
+    data = bytearray(jpegs[0])
+    data[200:-2] = b"\x00" * (len(data) - 202)  # header intact, scan data destroyed
+    with TestClient(app_factory()) as c, c.websocket_connect(URL) as ws:
+        open_session(ws)
+        ws.send_bytes(frame(1, 0, bytes(data)))
+        msg, _ = recv_reply(ws)
+        # libjpeg may decode zeros as a flat image or refuse it: either way a reply, no crash
+        assert msg["type"] in ("frame", "error")
+        ws.send_bytes(frame(2, 10_000, jpegs[0]))
+        assert recv_reply(ws)[0]["type"] == "frame"
+
+
+def test_text_instead_of_binary(app_factory, jpegs):
+    with TestClient(app_factory()) as c, c.websocket_connect(URL) as ws:
+        open_session(ws)
+        ws.send_text("this is not a frame")
+        _expect_error_then_recover(ws, jpegs, "expected_binary")
+
+
+@pytest.mark.parametrize("make", [jpeg_header, png_header], ids=["jpeg", "png"])
+def test_huge_image_header_refused_before_decoding(app_factory, jpegs, make):
+    enc = "jpeg" if make is jpeg_header else "png"
+    with TestClient(app_factory()) as c, c.websocket_connect(URL) as ws:
+        open_session(ws, frame={"encoding": enc})
+        ws.send_bytes(frame(1, 0, make(30000, 30000)))
+        msg, _ = recv_reply(ws)
+        assert msg["code"] == "too_many_pixels" and "30000x30000" in msg["message"]
+
+
+def test_message_over_limit_closes_1009(app_factory):
+    with TestClient(app_factory(max_message_bytes=100_000)) as c, c.websocket_connect(URL) as ws:
+        open_session(ws)
+        ws.send_bytes(frame(1, 0, b"\xff\xd8" + b"\x00" * 200_000))
+        with pytest.raises(WebSocketDisconnect) as exc:
+            while True:
+                ws.receive_text()
+        assert exc.value.code == CloseCode.MESSAGE_TOO_BIG
+
+
+def test_wrong_raw_size(app_factory, jpegs):
+    with TestClient(app_factory()) as c, c.websocket_connect(URL) as ws:
+        open_session(ws, frame={"encoding": "grey", "width": 40, "height": 30})
+        ws.send_bytes(frame(1, 0, b"\x80" * (40 * 30 - 1)))
+        msg, _ = recv_reply(ws)
+        assert msg["code"] == "wrong_size"
+        ws.send_bytes(frame(2, 40, b"\x80" * (40 * 30)))
+        assert recv_reply(ws)[0]["type"] == "frame"
+
+
+def test_jpeg_of_other_size_than_hello(app_factory, jpegs):
+    with TestClient(app_factory()) as c, c.websocket_connect(URL) as ws:
+        open_session(ws, frame={"encoding": "jpeg", "width": 640, "height": 480})
+        ws.send_bytes(frame(1, 0, jpegs[0]))  # 400x300
+        assert recv_reply(ws)[0]["code"] == "wrong_size"
+
+
+def test_timestamp_backwards(app_factory, jpegs):
+    with TestClient(app_factory()) as c, c.websocket_connect(URL) as ws:
+        open_session(ws)
+        ws.send_bytes(frame(0, 1000, jpegs[0]))
+        assert recv_reply(ws)[0]["type"] == "frame"
+        ws.send_bytes(frame(1, 999, jpegs[1]))
+        msg, _ = recv_reply(ws)
+        assert msg["code"] == "timestamp_backwards" and msg["seq"] == 1
+        ws.send_bytes(frame(2, 1040, jpegs[2]))
+        assert recv_reply(ws)[0]["seq"] == 2
+
+
+def _closed_with(ws, text_or_bytes) -> WebSocketDisconnect:
+    if isinstance(text_or_bytes, bytes):
+        ws.send_bytes(text_or_bytes)
+    else:
+        ws.send_text(text_or_bytes)
+    with pytest.raises(WebSocketDisconnect) as exc:
+        while True:
+            ws.receive_text()
+    return exc.value
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        "not json at all",
+        json.dumps({"type": "hello", "frame": {"encoding": "jpeg"}, "colour": "red"}),  # unknown
+        json.dumps({"type": "hello", "frame": {"encoding": "webp"}}),  # invalid value
+        json.dumps({"type": "hello"}),  # missing frame
+        json.dumps({"type": "hello", "frame": {"encoding": "grey"}}),  # raw without dims
+        json.dumps({"type": "hello", "frame": {"encoding": "jpeg"}, "fps": -3}),
+        json.dumps({"type": "hello", "frame": {"encoding": "jpeg"}, "mode": "turbo"}),
+        json.dumps({"type": "hello", "frame": {"encoding": "jpeg"}, "fba": {"fap_quant": 99}}),
+        json.dumps({"type": "hello", "frame": {"encoding": "bgr", "width": 30000,
+                                               "height": 30000}}),
+        json.dumps({"type": "bye", "frame": {"encoding": "jpeg"}}),
+    ],
+    ids=["not-json", "unknown-field", "bad-encoding", "no-frame", "raw-no-dims", "neg-fps",
+         "bad-mode", "bad-quant", "huge-dims", "wrong-type"],
+)
+def test_bad_hello_closes_4000(app_factory, bad):
+    with TestClient(app_factory()) as c, c.websocket_connect(URL) as ws:
+        ws.send_text(bad)
+        first = ws.receive_json()
+        assert first["type"] == "close" and first["code"] == CloseCode.BAD_HELLO
+        assert first["reason"].startswith("bad hello")
+        with pytest.raises(WebSocketDisconnect) as exc:
+            ws.receive_text()
+        assert exc.value.code == CloseCode.BAD_HELLO
+
+
+def test_unsupported_protocol_version(app_factory):
+    with TestClient(app_factory()) as c, c.websocket_connect(URL) as ws:
+        assert _closed_with(ws, hello(protocol=2)).code == CloseCode.UNSUPPORTED_VERSION
+
+
+def test_frame_before_hello(app_factory, jpegs):
+    with TestClient(app_factory()) as c, c.websocket_connect(URL) as ws:
+        assert _closed_with(ws, frame(0, 0, jpegs[0])).code == CloseCode.FRAME_BEFORE_HELLO
+
+
+def test_api_key(app_factory, jpegs):
+    app = app_factory(api_keys=frozenset({"k1"}))
+    with TestClient(app) as c:
+        with c.websocket_connect(URL) as ws:
+            assert _closed_with(ws, hello()).code == CloseCode.UNAUTHORIZED
+        with c.websocket_connect(URL) as ws:
+            assert _closed_with(ws, hello(api_key="nope")).code == CloseCode.UNAUTHORIZED
+        with c.websocket_connect(URL) as ws:
+            open_session(ws, api_key="k1")
+
+
+def test_max_sessions(app_factory):
+    with TestClient(app_factory(max_sessions=1)) as c, c.websocket_connect(URL) as ws1:
+        open_session(ws1)
+        with c.websocket_connect(URL) as ws2:
+            assert _closed_with(ws2, hello()).code == CloseCode.TRY_AGAIN_LATER
+        assert c.get("/readyz").status_code == 503
+
+
+def test_idle_timeout(app_factory):
+    with TestClient(app_factory(idle_timeout_s=0.3)) as c, c.websocket_connect(URL) as ws:
+        open_session(ws)
+        end = ws.receive_json()
+        assert end["type"] == "end"
+        ws.receive_bytes()
+        with pytest.raises(WebSocketDisconnect) as exc:
+            ws.receive_text()
+        assert exc.value.code == CloseCode.IDLE_TIMEOUT
+
+
+def test_resume_splices_a_valid_stream(app_factory, jpegs):
+    """A dropped session resumed with the last ResumeState continues the client's .fba."""
+    with TestClient(app_factory()) as c:
+        with c.websocket_connect(URL) as ws:
+            ready = ws.send_text(hello()) or ws.receive_json()
+            stream = ws.receive_bytes()
+            for i in range(6):
+                ws.send_bytes(frame(i, i * 40, jpegs[i]))
+                msg, chunk = recv_reply(ws)
+                stream += chunk
+            resume, tail = msg["resume"], bytes.fromhex(msg["fba_tail"])
+            # the connection "drops" here: no end chunk
+        stream += tail
+        with c.websocket_connect(URL) as ws:
+            ws.send_text(hello(resume=resume))
+            ready2 = ws.receive_json()
+            assert ready2["resumed"] and ready2["fba_header_bytes"] == 0
+            assert ready2["session_id"] == ready["session_id"]
+            for i in range(6, 10):
+                ws.send_bytes(frame(i, i * 40, jpegs[i]))
+                msg, chunk = recv_reply(ws)
+                if i == 6:
+                    assert msg["intra"]
+                stream += chunk
+            assert msg["resume"]["n_frames"] == 10
+            ws.send_text(json.dumps({"type": "end"}))
+            end = ws.receive_json()
+            while end["type"] != "end":
+                end = ws.receive_json()
+            stream += ws.receive_bytes()
+    frames = decode(stream)
+    assert len(frames) == 10
+    assert [f.is_intra for f in frames][6]
