@@ -35,6 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import skin as _skin
+from .annotations import load_pts
 from .skin import ColourSpace, SkinModel
 from .types import Box
 
@@ -60,9 +61,9 @@ SOURCES: tuple[str, ...] = ("combined", "cascade", "skin", "motion")
 
 #: Haar box → landmark box: ``(width gain, height gain, dx, dy)``, with the centre shift in
 #: units of the Haar box width. Median ratios measured on the HELEN-train crops
-#: (``bench/bench_detect.py --calibrate``); the frontal-face cascade's square box sits above
-#: the landmark box and is a little narrower than the jaw.
-CASCADE_BOX_GAIN: tuple[float, float, float, float] = (1.0, 1.0, 0.0, 0.0)
+#: (``bench/bench_detect.py --calibrate --limit 300``: 268 boxes on 300 crops); the cascade's
+#: square box is larger than the landmark box and sits 0.14 box widths higher.
+CASCADE_BOX_GAIN: tuple[float, float, float, float] = (0.860, 0.825, -0.004, 0.143)
 
 _CASCADE_FILE = "haarcascade_frontalface_default.xml"
 
@@ -90,6 +91,9 @@ class DetectorOptions:
     cascade_min_neighbors : int
     cascade_min_size : int
         Smallest face searched, pixels of the downscaled frame (at least 24, the model size).
+    cascade_min_weight : float
+        Boxes whose final-stage level weight is below this are dropped (real faces score
+        about 1-11; weak hits on smooth synthetic shapes score below 0).
     motion_threshold : float
         Grey-level change (after a 5x5 blur) that counts as motion.
     motion_memory_ms : int
@@ -105,10 +109,11 @@ class DetectorOptions:
     skin_threshold: float = 0.0
     min_blob_frac: float = 0.004
     max_skin_blobs: int = 3
-    cascade_max_side: int = 480
+    cascade_max_side: int = 320
     cascade_scale_factor: float = 1.1
     cascade_min_neighbors: int = 4
     cascade_min_size: int = 24
+    cascade_min_weight: float = 0.5
     motion_threshold: float = 10.0
     motion_memory_ms: int = 1000
     min_motion_frac: float = 0.05
@@ -124,8 +129,7 @@ class DetectorOptions:
         if self.cascade_min_size < 24:
             raise ValueError("cascade_min_size must be >= 24 (the cascade's window)")
         if self.skin_blur_sigma < 0 or self.motion_threshold <= 0 or self.motion_memory_ms < 0:
-            raise ValueError("skin_blur_sigma, motion_memory_ms must be >= 0, "
-                             "motion_threshold > 0")
+            raise ValueError("skin_blur_sigma, motion_memory_ms must be >= 0, motion_threshold > 0")
         for name in ("min_blob_frac", "min_motion_frac", "confirm_iou"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
@@ -138,14 +142,22 @@ _DEFAULT_OPTIONS = DetectorOptions()
 
 
 def _check_bgr(image: object, *, allow_grey: bool = False) -> NDArray[np.uint8]:
-    ok = (isinstance(image, np.ndarray) and image.dtype == np.uint8
-          and ((image.ndim == 3 and image.shape[2] == 3) or (allow_grey and image.ndim == 2)))
+    ok = (
+        isinstance(image, np.ndarray)
+        and image.dtype == np.uint8
+        and ((image.ndim == 3 and image.shape[2] == 3) or (allow_grey and image.ndim == 2))
+    )
     if not ok:
-        what = (f"{image.dtype} array of shape {image.shape}" if isinstance(image, np.ndarray)
-                else type(image).__name__)
+        what = (
+            f"{image.dtype} array of shape {image.shape}"
+            if isinstance(image, np.ndarray)
+            else type(image).__name__
+        )
         want = "(H, W, 3) BGR" + (" or (H, W) grey" if allow_grey else "")
-        raise ValueError(f"expected a uint8 image of shape {want}, got {what}; "
-                         "decode frames with cv2.imdecode(..., cv2.IMREAD_COLOR)")
+        raise ValueError(
+            f"expected a uint8 image of shape {want}, got {what}; "
+            "decode frames with cv2.imdecode(..., cv2.IMREAD_COLOR)"
+        )
     assert isinstance(image, np.ndarray)
     if image.shape[0] < 8 or image.shape[1] < 8:
         raise ValueError(f"image too small for face detection: {image.shape[:2]}")
@@ -246,8 +258,12 @@ def blob_ellipse(mask: NDArray) -> tuple[float, float, float, float, float] | No
     return cx, cy, sd_v, sd_h, angle
 
 
-def blob_box(mask: NDArray, gain: NDArray | tuple[float, float, float] = (1.0, 1.0, 0.0),
-             score: float = 1.0, source: str = "skin") -> Box | None:
+def blob_box(
+    mask: NDArray,
+    gain: NDArray | tuple[float, float, float] = (1.0, 1.0, 0.0),
+    score: float = 1.0,
+    source: str = "skin",
+) -> Box | None:
     """Face box of a binary blob from its image moments.
 
     A uniform ellipse with semi-axes ``a`` and ``b`` has axis standard deviations ``a/2`` and
@@ -278,9 +294,16 @@ def blob_box(mask: NDArray, gain: NDArray | tuple[float, float, float] = (1.0, 1
 
 
 def _scale_box(box: Box, s: float) -> Box:
-    """A box measured on an image scaled by ``s``, brought back to full resolution."""
-    return Box((box.x + 0.5) / s - 0.5, (box.y + 0.5) / s - 0.5, box.width / s, box.height / s,
-               box.angle, box.score, box.source)
+    """Bring a box measured on an image scaled by ``s`` back to full resolution."""
+    return Box(
+        (box.x + 0.5) / s - 0.5,
+        (box.y + 0.5) / s - 0.5,
+        box.width / s,
+        box.height / s,
+        box.angle,
+        box.score,
+        box.source,
+    )
 
 
 # -- skin colour --------------------------------------------------------------------------------
@@ -313,8 +336,9 @@ def skin_mask(
     return mask, s
 
 
-def _blobs_of(mask: NDArray[np.uint8], n_max: int, min_area: float, gain: NDArray,
-              source: str) -> list[Box]:
+def _blobs_of(
+    mask: NDArray[np.uint8], n_max: int, min_area: float, gain: NDArray, source: str
+) -> list[Box]:
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     if n <= 1:
         return []
@@ -327,7 +351,7 @@ def _blobs_of(mask: NDArray[np.uint8], n_max: int, min_area: float, gain: NDArra
             break
         k = int(i) + 1
         x, y, w, h = (int(v) for v in stats[k, :4])
-        sub = (labels[y:y + h, x:x + w] == k).astype(np.uint8)
+        sub = (labels[y : y + h, x : x + w] == k).astype(np.uint8)
         b = blob_box(sub, gain, score=float(areas[i]) / total, source=source)
         if b is not None:
             out.append(Box(b.x + x, b.y + y, b.width, b.height, b.angle, b.score, b.source))
@@ -364,7 +388,7 @@ def skin_blobs(
 def detect_skin(
     image_bgr: NDArray[np.uint8], skin_model: SkinModel, options: DetectorOptions | None = None
 ) -> Box | None:
-    """The paper's colour start: the largest skin blob as an oriented face box.
+    """Find the largest skin blob as an oriented face box (the paper's colour start).
 
     Parameters
     ----------
@@ -386,7 +410,7 @@ def detect_skin(
 
 @functools.cache
 def _cascade(name: str = _CASCADE_FILE) -> cv2.CascadeClassifier:
-    """The cascade classifier, loaded once per process (read-only after loading)."""
+    """Load the cascade classifier once per process (read-only after loading)."""
     path = Path(cv2.data.haarcascades) / name
     clf = cv2.CascadeClassifier(str(path))
     if clf.empty():
@@ -412,7 +436,8 @@ def detect_cascade(
     Returns
     -------
     list of Box
-        ``source="cascade"``, angle 0, ``score`` = the cascade's level weight; boxes mapped
+        ``source="cascade"``, angle 0, ``score`` = the cascade's level weight (at least
+        ``cascade_min_weight``); boxes mapped
         to the landmark-box convention with :data:`CASCADE_BOX_GAIN`.
     """
     opt = _DEFAULT_OPTIONS if options is None else options
@@ -429,8 +454,8 @@ def detect_cascade(
     )
     boxes = [
         _scale_box(_cascade_to_landmark(*(float(v) for v in r), float(wt)), s)
-        for r, wt in zip(np.asarray(rects).reshape(-1, 4), np.asarray(weights).ravel(),
-                         strict=True)
+        for r, wt in zip(np.asarray(rects).reshape(-1, 4), np.asarray(weights).ravel(), strict=True)
+        if wt >= opt.cascade_min_weight
     ]
     return sorted(boxes, key=lambda b: -b.score)
 
@@ -488,7 +513,7 @@ def load_skin_model(
     refit: bool = False,
     n_calibration: int = 200,
 ) -> SkinModel:
-    """The calibrated skin model for ``space``: loaded from the model directory, or built.
+    """Load the calibrated skin model for ``space`` from the model directory, or build it.
 
     Building (a few seconds on 2 cores): UCI + HELEN-train skin statistics
     (:func:`service.core.skin.skin_training_pixels`), EM fits of both mixtures, the table,
@@ -525,7 +550,7 @@ def load_skin_model(
         img = cv2.imread(str(files[i]), cv2.IMREAD_COLOR)
         if img is not None:
             images.append(img)
-            truths.append(landmark_box(_skin.read_pts(files[i].with_suffix(".pts"))))
+            truths.append(landmark_box(load_pts(files[i].with_suffix(".pts"), one_based=False)))
     model = model.with_box_gain(fit_skin_box_gain(model, images, truths))
     model.save(path)
     return model
@@ -617,8 +642,9 @@ class FaceFinder:
         moving = self._motion(image, timestamp_ms)
         mask, s = skin_mask(image, self.skin_model, opt)
         if moving.shape != mask.shape:  # same downscale rule; guard anyway
-            moving = cv2.resize(moving.astype(np.uint8), mask.shape[::-1],
-                                interpolation=cv2.INTER_NEAREST).astype(bool)
+            moving = cv2.resize(
+                moving.astype(np.uint8), mask.shape[::-1], interpolation=cv2.INTER_NEAREST
+            ).astype(bool)
         min_area = opt.min_blob_frac * mask.size
         gain = self.skin_model.box_gain
         blobs = _blobs_of(mask, opt.max_skin_blobs, min_area, gain, "skin")
@@ -635,15 +661,15 @@ class FaceFinder:
                 c = cascade[j]
                 if not used[j]:
                     used[j] = True
-                    combined.append(Box(c.x, c.y, c.width, c.height, full.angle,
-                                        c.score, "combined"))
+                    combined.append(
+                        Box(c.x, c.y, c.width, c.height, full.angle, c.score, "combined")
+                    )
                 continue
             if first:
                 continue
             frac = _moving_fraction(moving, b)
             if frac >= opt.min_motion_frac:
-                skin.append(Box(full.x, full.y, full.width, full.height, full.angle, frac,
-                                "skin"))
+                skin.append(Box(full.x, full.y, full.width, full.height, full.angle, frac, "skin"))
         lone = [c for c, u in zip(cascade, used, strict=True) if not u]
         out = combined + lone + sorted(skin, key=lambda b: -b.score)
         if not first:

@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import settings
+from .annotations import load_pts
 
 __all__ = [
     "ColourSpace",
@@ -38,7 +39,6 @@ __all__ = [
     "to_colour_space",
     "lut_index",
     "skin_training_pixels",
-    "read_pts",
     "default_model_path",
     "face_skin_pixels",
     "uci_pixels",
@@ -148,8 +148,9 @@ class Gmm:
         -------
         ndarray of shape (N, K), float64
         """
-        return _component_log_pdf(np.asarray(x, np.float64), self.weights, self.means,
-                                   self.covariances)
+        return _component_log_pdf(
+            np.asarray(x, np.float64), self.weights, self.means, self.covariances
+        )
 
     def log_pdf(self, x: NDArray) -> NDArray[np.float64]:
         """Mixture log density ``log p(x)``.
@@ -341,8 +342,9 @@ class SkinModel:
 
     # -- construction -------------------------------------------------------------------------
     @classmethod
-    def from_mixtures(cls, space: ColourSpace | str, skin: Gmm, nonskin: Gmm,
-                      box_gain: NDArray | None = None) -> SkinModel:
+    def from_mixtures(
+        cls, space: ColourSpace | str, skin: Gmm, nonskin: Gmm, box_gain: NDArray | None = None
+    ) -> SkinModel:
         """Build the lookup table for two given mixtures.
 
         Parameters
@@ -370,7 +372,7 @@ class SkinModel:
         space: ColourSpace | str = ColourSpace.CBCR,
         n_skin: int = 4,
         n_nonskin: int = 8,
-        max_samples: int = 60_000,
+        max_samples: int = 30_000,
     ) -> SkinModel:
         """Fit both mixtures by EM and precompute the table.
 
@@ -426,8 +428,12 @@ class SkinModel:
         -------
         ndarray of shape (H, W), float32
         """
-        if (not isinstance(image_bgr, np.ndarray) or image_bgr.dtype != np.uint8
-                or image_bgr.ndim != 3 or image_bgr.shape[2] != 3):
+        if (
+            not isinstance(image_bgr, np.ndarray)
+            or image_bgr.dtype != np.uint8
+            or image_bgr.ndim != 3
+            or image_bgr.shape[2] != 3
+        ):
             raise ValueError(
                 "image must be a BGR uint8 array of shape (H, W, 3), got "
                 f"{getattr(image_bgr, 'dtype', type(image_bgr))} {getattr(image_bgr, 'shape', '')}"
@@ -435,7 +441,7 @@ class SkinModel:
         return self.lut[lut_index(image_bgr)]
 
     def with_box_gain(self, box_gain: NDArray) -> SkinModel:
-        """A copy with another blob → box calibration (the table is shared)."""
+        """Return a copy with another blob → box calibration (the table is shared)."""
         return SkinModel(self.space, self.skin, self.nonskin, self.lut, np.asarray(box_gain))
 
     # -- persistence --------------------------------------------------------------------------
@@ -443,8 +449,12 @@ class SkinModel:
         """Write the model as ``.npz`` (mixtures, table and calibration)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        arrays = {"version": np.array(_FORMAT_VERSION), "space": np.array(str(self.space)),
-                  "lut": self.lut, "box_gain": self.box_gain}
+        arrays = {
+            "version": np.array(_FORMAT_VERSION),
+            "space": np.array(str(self.space)),
+            "lut": self.lut,
+            "box_gain": self.box_gain,
+        }
         for name, g in (("skin", self.skin), ("nonskin", self.nonskin)):
             arrays[f"{name}_weights"] = g.weights
             arrays[f"{name}_means"] = g.means
@@ -469,8 +479,9 @@ class SkinModel:
                 name: Gmm(z[f"{name}_weights"], z[f"{name}_means"], z[f"{name}_covariances"])
                 for name in ("skin", "nonskin")
             }
-            return cls(ColourSpace(str(z["space"])), g["skin"], g["nonskin"], z["lut"],
-                       z["box_gain"])
+            return cls(
+                ColourSpace(str(z["space"])), g["skin"], g["nonskin"], z["lut"], z["box_gain"]
+            )
 
 
 # -- training data ----------------------------------------------------------------------------
@@ -483,31 +494,6 @@ _SKIN_POLYGONS_IBUG68: tuple[tuple[int, ...], ...] = (
     (15, 14, 13, 12, 54, 35, 47, 46, 45),  # subject's left cheek
     (27, 42, 35, 31, 39),  # nose
 )
-
-
-def read_pts(path: str | Path) -> NDArray[np.float64]:
-    """Read an iBUG ``.pts`` file, with or without the ``version/n_points/{ }`` header.
-
-    Parameters
-    ----------
-    path : str or Path
-
-    Returns
-    -------
-    ndarray of shape (N, 2), float64
-        Coordinates exactly as written (no 1-based correction).
-    """
-    rows = []
-    for line in Path(path).read_text().splitlines():
-        parts = line.split()
-        if len(parts) == 2:
-            try:
-                rows.append((float(parts[0]), float(parts[1])))
-            except ValueError:
-                continue
-    if not rows:
-        raise ValueError(f"{path}: no points")
-    return np.array(rows)
 
 
 def _shrink(poly: NDArray[np.float64], factor: float) -> NDArray[np.float64]:
@@ -559,8 +545,14 @@ def face_skin_pixels(
     return out[0], out[1]
 
 
+def _is_grey(image_bgr: NDArray[np.uint8], tol: float = 3.0) -> bool:
+    """Tell whether the image has (almost) no chroma: mean ``|Cb-128| + |Cr-128| < tol``."""
+    ycc = cv2.cvtColor(image_bgr[::4, ::4], cv2.COLOR_BGR2YCrCb).astype(np.float32)
+    return float(np.abs(ycc[..., 1:] - 128.0).sum(axis=-1).mean()) < tol
+
+
 def uci_pixels(data_dir: Path | None = None) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
-    """The UCI Skin Segmentation pixels (``B G R label``, 1 = skin).
+    """Read the UCI Skin Segmentation pixels (``B G R label``, 1 = skin).
 
     Returns
     -------
@@ -615,9 +607,11 @@ def skin_training_pixels(
         pick = rng.choice(len(files), min(n_faces, len(files)), replace=False)
         for i in sorted(pick):
             img = cv2.imread(str(files[i]), cv2.IMREAD_COLOR)
-            if img is None:
-                continue
-            s, ns = face_skin_pixels(img, read_pts(files[i].with_suffix(".pts")), rng, n_per_face)
+            if img is None or _is_grey(img):
+                continue  # a grey photo's skin has no chroma and would teach "grey is skin"
+            s, ns = face_skin_pixels(
+                img, load_pts(files[i].with_suffix(".pts"), one_based=False), rng, n_per_face
+            )
             skins.append(s)
             nonskins.append(ns)
         # Balance the classes' sources: as many UCI non-skin pixels as face-background ones,
