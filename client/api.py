@@ -161,7 +161,9 @@ class TrackClient:
         self.resume_state: ResumeState | None = None
         self.end_reply: EndReply | None = None
         self._ws: ClientConnection | None = None
-        self._unacked: OrderedDict[int, tuple[bytes, float]] = OrderedDict()
+        # seq -> [message, time sent, connection generation it was sent on]
+        self._unacked: OrderedDict[int, list[Any]] = OrderedDict()
+        self._gen = 0
         self._space = asyncio.Condition()
         self._connected = asyncio.Event()
         self._events: asyncio.Queue[Event | SessionClosed | None] = asyncio.Queue(maxsize=256)
@@ -223,14 +225,18 @@ class TrackClient:
                     lambda: len(self._unacked) < self.window or self._closed is not None
                 )
         self._raise_if_closed()
-        self._unacked[seq] = (message, time.perf_counter())
+        entry: list[Any] = [message, time.perf_counter(), -1]
+        self._unacked[seq] = entry
         if not lossless and len(self._unacked) > 4 * self.window:  # live: forget dropped ones
             self._unacked.popitem(last=False)
         while True:
             await self._connected.wait()
             self._raise_if_closed()
+            if entry[2] == self._gen:
+                break  # the reconnection already resent it
             try:
                 assert self._ws is not None
+                entry[2] = self._gen
                 await self._ws.send(message)
                 break
             except ConnectionClosed:
@@ -336,9 +342,12 @@ class TrackClient:
                 session_id=ready.session_id, n_frames=0, n_dropped=0, last_seq=-1
             )
         if resume and self.hello.mode is Mode.LOSSLESS:
-            for message, _ in list(self._unacked.values()):
-                await ws.send(message)
+            self._gen += 1
+            for entry in list(self._unacked.values()):
+                entry[2] = self._gen
+                await ws.send(entry[0])
         elif resume:
+            self._gen += 1
             self._unacked.clear()
         self._connected.set()
 
