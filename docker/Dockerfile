@@ -1,0 +1,60 @@
+# facetrack service image.
+#
+# Build context (docker/build_local.sh fills docker/context/ this way):
+#   wheels/   every dependency as a wheel, and requirements.txt, the project's dependency list
+#   app/      the facetrack wheel itself
+# Elsewhere `docker/build_local.sh context` makes the same folder (it only needs pip and git):
+# it runs `pip wheel --no-deps -w docker/context/app .`, writes the [project] dependencies to
+# wheels/requirements.txt and `pip download --only-binary=:all:`s them into wheels/;
+# then: docker build -t facetrack:latest -f docker/Dockerfile docker/context
+#
+# Nothing from the research data or a trained model is in the image: mount the data directory
+# at /data (read-only) and a model directory at /models; `facetrack serve` builds the default
+# model into /models at start when it is absent (or run `facetrack model build` once).
+
+FROM python:3.11-slim AS build
+ENV PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PIP_NO_INDEX=1 \
+    PIP_FIND_LINKS=/wheels
+# Dependencies first, in their own layer: a change to the service's code reuses it.
+COPY wheels/ /wheels/
+# Install from the copied wheels only, then drop what a server never runs: the test suites
+# vendored in numpy/scipy/matplotlib and byte-code caches (compiled once at the end).
+RUN python3 -m venv /opt/venv \
+    && /opt/venv/bin/pip install --no-compile -r /wheels/requirements.txt \
+    && find /opt/venv -depth -type d \( -name tests -o -name __pycache__ \) \
+        -path '*/site-packages/*' -exec rm -rf {} +
+COPY app/ /app/
+RUN /opt/venv/bin/pip install --no-compile --no-deps /app/facetrack-*.whl \
+    && /opt/venv/bin/pip uninstall --yes pip setuptools \
+    && /opt/venv/bin/python3 -m compileall -q -j 0 /opt/venv/lib
+
+FROM python:3.11-slim
+LABEL org.opencontainers.image.title="facetrack" \
+      org.opencontainers.image.description="CANDIDE-3 face tracking service with MPEG-4 FBA output"
+# An unprivileged user with a fixed uid, so mounted volumes can be chowned to it.
+RUN groupadd --system --gid 10001 facetrack \
+    && useradd --system --uid 10001 --gid facetrack --no-create-home --home-dir /nonexistent \
+        --shell /usr/sbin/nologin facetrack \
+    && mkdir -p /models /data \
+    && chown facetrack:facetrack /models
+COPY --from=build /opt/venv /opt/venv
+# Configuration is environment only (FACETRACK_* is read by the service's settings).
+ENV PATH=/opt/venv/bin:$PATH \
+    PYTHONUNBUFFERED=1 \
+    PYTHONDONTWRITEBYTECODE=1 \
+    MPLCONFIGDIR=/tmp/matplotlib \
+    FACETRACK_DATA_DIR=/data \
+    FACETRACK_MODEL_DIR=/models
+VOLUME ["/models"]
+USER 10001:10001
+WORKDIR /tmp
+EXPOSE 8000
+# /readyz answers 200 once the model is loaded; the check uses the Python already here.
+HEALTHCHECK --interval=10s --timeout=3s --start-period=180s --retries=3 \
+    CMD ["python3", "-c", "import sys, urllib.request as u; sys.exit(u.urlopen('http://127.0.0.1:8000/readyz', timeout=2).status != 200)"]
+# uvicorn traps SIGTERM: it stops accepting, closes live WebSockets (the service ends their
+# FBA streams) and runs the lifespan shutdown within --timeout-graceful-shutdown.
+STOPSIGNAL SIGTERM
+CMD ["facetrack", "serve", "--host", "0.0.0.0", "--port", "8000"]

@@ -1,0 +1,17 @@
+# Service settings, all FACETRACK_* environment variables (docs/protocol.md lists them).
+apiVersion: v1
+kind: ConfigMap
+metadata:
+  name: facetrack-config
+data:
+  FACETRACK_DATA_DIR: /data
+  FACETRACK_MODEL_DIR: /models
+  # One uvicorn process per pod: the HPA scales pods, not workers.
+  FACETRACK_WORKERS: "1"
+  FACETRACK_COMPUTE_THREADS: "1"
+  # Also uvicorn's WebSocket message limit (facetrack serve passes it as ws_max_size).
+  FACETRACK_MAX_MESSAGE_BYTES: "4194304"
+  FACETRACK_MAX_SESSIONS: "16"
+  FACETRACK_IDLE_TIMEOUT_S: "30"
+  OMP_NUM_THREADS: "1"
+  OPENBLAS_NUM_THREADS: "1"
