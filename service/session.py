@@ -10,6 +10,7 @@ No web library is imported here: the session is a plain object over arrays, test
 
 from __future__ import annotations
 
+import copy
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -227,12 +228,13 @@ _STUFFED_PLANE_START = b"\x7f\x00\x00\x01\xbb"
 def _tail(encoder: Any) -> bytes:
     """Return the encoder's pending bits completed by stuffing (0x7F when aligned).
 
-    Equal to ``copy.deepcopy(encoder).end()[:-4]`` (tested), without the 5 ms deep copy. It
-    reads the bit writer's accumulator, because FbaEncoder has no public accessor for it.
+    Equal to ``copy.deepcopy(encoder).end()[:-4]`` (tested) without deep-copying the whole
+    encoder (milliseconds): only its bit writer, which holds under 8 bits here, is copied and
+    stuffed. FbaEncoder has no public accessor for this; the fallback is the full copy.
     """
-    writer = encoder._writer
-    n_acc, acc = int(writer.n_acc), int(writer.acc)
-    if n_acc == 0:
-        return b"\x7f"
-    pad = 8 - n_acc  # a 0 then pad - 1 ones
-    return bytes([((acc << pad) | ((1 << (pad - 1)) - 1)) & 0xFF])
+    writer = getattr(encoder, "_writer", None)
+    if writer is None or not hasattr(writer, "stuffing") or not hasattr(writer, "take"):
+        return copy.deepcopy(encoder).end()[:-4]
+    w = copy.deepcopy(writer)
+    w.stuffing()
+    return bytes(w.take())

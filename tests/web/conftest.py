@@ -38,7 +38,9 @@ def clip_frames() -> list[np.ndarray]:
 
 @pytest.fixture(scope="session")
 def jpegs(clip_frames) -> list[bytes]:
-    return [cv2.imencode(".jpg", f, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes() for f in clip_frames]
+    return [
+        cv2.imencode(".jpg", f, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes() for f in clip_frames
+    ]
 
 
 @pytest.fixture(scope="session")
@@ -62,5 +64,3 @@ def app_factory(model):
         return create_app(make_settings(**kw), model=model)
 
     return make
-
-

@@ -72,10 +72,14 @@ def install() -> list[str]:
     installed = []
     for name, attrs in (
         ("service.core.tracker", {"Tracker": Tracker, "TrackerOptions": TrackerOptions}),
-        ("service.core.model", {"ensure_model": lambda *a, **k: FakeModel(),
-                                "load_model": lambda p: FakeModel()}),
-        ("service.fap.fapu", {"fapu_from_neutral": fapu_from_neutral,
-                              "faps_from_model": faps_from_model}),
+        (
+            "service.core.model",
+            {"ensure_model": lambda *a, **k: FakeModel(), "load_model": lambda p: FakeModel()},
+        ),
+        (
+            "service.fap.fapu",
+            {"fapu_from_neutral": fapu_from_neutral, "faps_from_model": faps_from_model},
+        ),
     ):
         try:
             __import__(name)

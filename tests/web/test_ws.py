@@ -36,8 +36,13 @@ def test_lossless_session_round_trip(app_factory, jpegs):
         end = ws.receive_json()
         while end["type"] == "calibration":
             end = ws.receive_json()
-        assert end == {"type": "end", "n_frames": 10, "n_dropped": 0, "n_errors": 0,
-                       "fba_bytes": end["fba_bytes"]}
+        assert end == {
+            "type": "end",
+            "n_frames": 10,
+            "n_dropped": 0,
+            "n_errors": 0,
+            "fba_bytes": end["fba_bytes"],
+        }
         stream += ws.receive_bytes()
         with pytest.raises(WebSocketDisconnect) as exc:
             ws.receive_text()
@@ -234,12 +239,23 @@ def _closed_with(ws, text_or_bytes) -> WebSocketDisconnect:
         json.dumps({"type": "hello", "frame": {"encoding": "jpeg"}, "fps": -3}),
         json.dumps({"type": "hello", "frame": {"encoding": "jpeg"}, "mode": "turbo"}),
         json.dumps({"type": "hello", "frame": {"encoding": "jpeg"}, "fba": {"fap_quant": 99}}),
-        json.dumps({"type": "hello", "frame": {"encoding": "bgr", "width": 30000,
-                                               "height": 30000}}),
+        json.dumps(
+            {"type": "hello", "frame": {"encoding": "bgr", "width": 30000, "height": 30000}}
+        ),
         json.dumps({"type": "bye", "frame": {"encoding": "jpeg"}}),
     ],
-    ids=["not-json", "unknown-field", "bad-encoding", "no-frame", "raw-no-dims", "neg-fps",
-         "bad-mode", "bad-quant", "huge-dims", "wrong-type"],
+    ids=[
+        "not-json",
+        "unknown-field",
+        "bad-encoding",
+        "no-frame",
+        "raw-no-dims",
+        "neg-fps",
+        "bad-mode",
+        "bad-quant",
+        "huge-dims",
+        "wrong-type",
+    ],
 )
 def test_bad_hello_closes_4000(app_factory, bad):
     with TestClient(app_factory()) as c, c.websocket_connect(URL) as ws:

@@ -1,0 +1,61 @@
+"""Image header parsing and payload checks (no server)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from service.web.frames import FrameError, FrameSpec, check_payload, decode_payload, image_size
+from service.web.protocol import ErrorCode, FrameEncoding, pack_frame, unpack_frame
+
+from .helpers import jpeg_header, png_header
+
+IMG = (np.arange(48 * 64 * 3) % 251).astype(np.uint8).reshape(48, 64, 3)
+
+
+@pytest.mark.parametrize("ext", [".jpg", ".png"])
+def test_image_size_from_real_encoders(ext):
+    data = cv2.imencode(ext, IMG)[1].tobytes()
+    enc = FrameEncoding.JPEG if ext == ".jpg" else FrameEncoding.PNG
+    assert image_size(enc, data) == (64, 48)
+    assert decode_payload(FrameSpec(enc, None, None, 10_000), data).shape == (48, 64, 3)
+
+
+def test_progressive_jpeg_size():
+    data = cv2.imencode(".jpg", IMG, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1].tobytes()
+    assert image_size(FrameEncoding.JPEG, data) == (64, 48)
+
+
+@pytest.mark.parametrize("make", [jpeg_header, png_header])
+def test_huge_header_refused_without_allocation(make):
+    enc = FrameEncoding.JPEG if make is jpeg_header else FrameEncoding.PNG
+    with pytest.raises(FrameError) as exc:
+        check_payload(FrameSpec(enc, None, None, 1_000_000), make(30000, 30000))
+    assert exc.value.code is ErrorCode.TOO_MANY_PIXELS
+
+
+def test_truncated_jpeg_is_undecodable():
+    data = cv2.imencode(".jpg", IMG)[1].tobytes()
+    with pytest.raises(FrameError) as exc:
+        decode_payload(FrameSpec(FrameEncoding.JPEG, None, None, 10_000), data[:-50])
+    assert exc.value.code is ErrorCode.UNDECODABLE
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.binary(max_size=300))
+def test_random_bytes_never_crash(data):
+    for enc in (FrameEncoding.JPEG, FrameEncoding.PNG):
+        try:
+            decode_payload(FrameSpec(enc, None, None, 10_000), data)
+        except FrameError:
+            pass
+
+
+@given(st.integers(0, 2**32 - 1), st.integers(-(2**63), 2**63 - 1), st.binary(max_size=50),
+       st.integers(0, 2**32 - 1))  # fmt: skip
+def test_frame_header_round_trip(seq, ts, payload, flags):
+    got = unpack_frame(pack_frame(seq, ts, payload, flags))
+    assert got[:3] == (seq, flags, ts) and bytes(got[3]) == payload

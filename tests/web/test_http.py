@@ -1,0 +1,84 @@
+"""HTTP endpoints: upload, health, readiness, metrics, OpenAPI."""
+
+from __future__ import annotations
+
+import base64
+import json
+
+import cv2
+import pytest
+from fastapi.testclient import TestClient
+
+from service.fap.fba import decode
+
+from .conftest import clip_path
+
+
+def _lines(resp) -> list[dict]:
+    return [json.loads(x) for x in resp.text.splitlines() if x]
+
+
+def test_health_ready_metrics_openapi(app_factory, jpegs):
+    with TestClient(app_factory()) as c:
+        assert c.get("/healthz").json() == {"status": "ok"}
+        r = c.get("/readyz")
+        assert r.status_code == 200 and r.json()["ready"]
+        with c.websocket_connect("/v1/track") as ws:
+            ws.send_text(json.dumps({"type": "hello", "frame": {"encoding": "jpeg"}}))
+            ws.receive_json()
+            ws.receive_bytes()
+            from service.web.protocol import pack_frame
+
+            ws.send_bytes(pack_frame(0, 0, jpegs[0]))
+            ws.receive_json()
+            text = c.get("/metrics").text
+            assert "facetrack_sessions_active 1.0" in text
+        text = c.get("/metrics").text
+        for name in ("facetrack_frames_total", "facetrack_frames_dropped_total",
+                     "facetrack_reinitialisations_total", "facetrack_frame_latency_seconds_bucket",
+                     "facetrack_track_seconds_bucket", "facetrack_sessions_total"):  # fmt: skip
+            assert name in text
+        assert "/v1/track/file" in c.get("/openapi.json").json()["paths"]
+
+
+def test_upload_video_gives_track_and_fba(app_factory):
+    path = clip_path()
+    if not path.exists():
+        pytest.skip("clip missing")
+    with TestClient(app_factory()) as c, path.open("rb") as f:
+        r = c.post("/v1/track/file", files={"files": ("clip.mp4", f, "video/mp4")},
+                   data={"options": json.dumps({"max_frames": 12})})  # fmt: skip
+    assert r.status_code == 200 and r.headers["content-type"].startswith("application/x-ndjson")
+    lines = _lines(r)
+    assert lines[0] == {"type": "progress", "n_done": 0, "n_total": 12}
+    frames = [x for x in lines if x["type"] == "frame"]
+    assert [x["seq"] for x in frames] == list(range(12))
+    done = lines[-1]
+    assert done["type"] == "done" and done["n_frames"] == 12 and done["fps"] == 25.0
+    assert len(decode(base64.b64decode(done["fba_base64"]))) == 12
+
+
+def test_upload_images_with_one_bad_image(app_factory, clip_frames):
+    files = [("files", (f"{i}.jpg", cv2.imencode(".jpg", im)[1].tobytes(), "image/jpeg"))
+             for i, im in enumerate(clip_frames[:3])]  # fmt: skip
+    files.insert(1, ("files", ("bad.jpg", b"\xff\xd8garbage", "image/jpeg")))
+    with TestClient(app_factory()) as c:
+        r = c.post("/v1/track/file", files=files, data={"options": json.dumps({"fps": 10})})
+    lines = _lines(r)
+    assert [x["type"] for x in lines if x["type"] in ("frame", "error")] == [
+        "frame", "error", "frame", "frame"]  # fmt: skip
+    assert lines[-1]["n_frames"] == 3 or lines[-1]["n_frames"] == 4
+
+
+def test_upload_limits_and_keys(app_factory):
+    with TestClient(app_factory(max_upload_bytes=1000)) as c:
+        r = c.post("/v1/track/file", files={"files": ("a.jpg", b"\x00" * 5000, "image/jpeg")})
+        assert r.status_code == 413
+    with TestClient(app_factory(api_keys=frozenset({"s3cret"}))) as c:
+        r = c.post("/v1/track/file", files={"files": ("a.jpg", b"\xff\xd8", "image/jpeg")})
+        assert r.status_code == 401
+    with TestClient(app_factory()) as c:
+        r = c.post("/v1/track/file", data={"options": "{}"})
+        assert r.status_code == 422
+        r = c.post("/v1/track/file", files={"files": ("a.bin", b"not a video", "x/y")})
+        assert _lines(r)[-1]["code"] == "bad_upload"
