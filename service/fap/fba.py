@@ -23,9 +23,10 @@ Values are integers in FAPU (``fapu.py``); visemes and expressions are :class:`V
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+
+import numpy as np
 
 from .arith import AdaptiveModel, ArithDecoder, ArithEncoder, BitReader, StreamError
 from .faps import FAP_GROUPS, FAP_INFO, N_FAPS, Fap
@@ -140,9 +141,7 @@ class FbaError(ValueError):
         Bit position (from the start of the data) where decoding failed, -1 if unknown.
     """
 
-    def __init__(
-        self, message: str, frames: Sequence[FbaFrame] = (), bit_offset: int = -1
-    ) -> None:
+    def __init__(self, message: str, frames: Sequence[FbaFrame] = (), bit_offset: int = -1) -> None:
         super().__init__(message)
         self.frames: list[FbaFrame] = list(frames)
         self.bit_offset = bit_offset
@@ -196,6 +195,8 @@ class FbaFrame:
         Present when FAP 2 is in the mask.
     n_baps : int
         Number of BAPs the frame carried (parsed and skipped).
+    n_skip : int
+        ``number_of_frames_to_skip`` sent with the frame.
     """
 
     index: int
@@ -208,19 +209,23 @@ class FbaFrame:
     viseme: Viseme | None = None
     expression: Expression | None = None
     n_baps: int = 0
+    n_skip: int = 0
 
 
 def format_frame(frame: FbaFrame) -> str:
     """One line in the format of the test vectors' ``*.expected.txt`` (no newline)."""
-    parts = [f"{frame.index} pts={frame.pts_ms} fap_quant={frame.fap_quant} "
-             f"frame_rate={frame.frame_rate}"]
+    parts = [
+        f"{frame.index} pts={frame.pts_ms} fap_quant={frame.fap_quant} "
+        f"frame_rate={frame.frame_rate}"
+    ]
     if frame.viseme is not None:
         v = frame.viseme
         parts.append(f"V({v.select1},{v.select2},{v.blend},{v.defbit})")
     if frame.expression is not None:
         e = frame.expression
-        parts.append(f"E({e.select1},{e.intensity1},{e.select2},{e.intensity2},"
-                     f"{e.init_face},{e.defbit})")
+        parts.append(
+            f"E({e.select1},{e.intensity1},{e.select2},{e.intensity2},{e.init_face},{e.defbit})"
+        )
     parts.append("mt=" + "".join(str(t) for t in frame.mask_types))
     parts.extend(f"{int(f)}={v}" for f, v in frame.faps.items())
     return " ".join(parts)
@@ -356,7 +361,9 @@ class _FapState:
         v = self.ve_prev
         return Expression(v[3], v[4], v[5], v[6], self.init_face, self.expression_def)
 
-    def frame(self, index: int, pts: int, is_intra: bool, n_baps: int = 0) -> FbaFrame:
+    def frame(
+        self, index: int, pts: int, is_intra: bool, n_baps: int = 0, n_skip: int = 0
+    ) -> FbaFrame:
         faps = {Fap(i + 1): self.prev[i] for i in range(2, N_FAPS) if self.mask[i]}
         return FbaFrame(
             index=index,
@@ -369,6 +376,7 @@ class _FapState:
             viseme=self.viseme() if self.mask[0] else None,
             expression=self.expression() if self.mask[1] else None,
             n_baps=n_baps,
+            n_skip=n_skip,
         )
 
 
@@ -432,8 +440,7 @@ class FbaDecoder:
             if nxt == FBA_OBJECT_END_CODE:
                 return self.frames
             if nxt is None and r.n_bits - r.pos < 4:
-                raise StreamError(f"stream ends at bit {r.n_bits} without the end code "
-                                  f"00 00 01 B1")
+                raise StreamError(f"stream ends at bit {r.n_bits} without the end code 00 00 01 B1")
             self._frame()
 
     def _frame(self) -> None:
@@ -491,7 +498,7 @@ class FbaDecoder:
                 if bst.real_frame_rate == 0:
                     raise StreamError("BAP frame rate is 0")
                 st.next_pts += (n_skip + 1) * 1000.0 / bst.real_frame_rate
-        self.frames.append(st.frame(len(self.frames), pts, bool(is_intra), n_baps))
+        self.frames.append(st.frame(len(self.frames), pts, bool(is_intra), n_baps, n_skip))
 
     def _skip_frames(self) -> int:
         r = self.reader
@@ -611,8 +618,10 @@ class FbaDecoder:
                 if bst.mask[i]:
                     lims = (bst.i_max[i], bst.i_min[i], bst.p_max[i], bst.p_min[i])
                     if any(v is None for v in lims):
-                        raise StreamError(f"BAP {i + 1} is coded but its range table was never "
-                                          "sent (default BAP tables are not supported)")
+                        raise StreamError(
+                            f"BAP {i + 1} is coded but its range table was never "
+                            "sent (default BAP tables are not supported)"
+                        )
                     bst.models[i] = AdaptiveModel(bst.p_max[i] - bst.p_min[i] + 1)  # type: ignore[operator]
             bst.seen_intra = True
         elif not bst.seen_intra:
@@ -715,6 +724,13 @@ class EncoderOptions:
         ``"none"``, ``"intra"`` (stuffing and ``00 00 01 BB`` before every intra frame) or
         ``"all"`` (before every frame; then every frame chunk ends byte aligned and any
         prefix of chunks can be closed by the 4-byte end code alone).
+    mask_types : tuple of int or None
+        Explicit ``fap_mask_type`` of the 10 groups: 0 (no FAP of the group may be in the
+        mask), 3 (every FAP of the group must be), 1 or 2 (a group mask is sent). None: 3 for
+        full groups, 0 for empty ones, 1 (2 with ``interpolate``) for the rest.
+    i_range : int or None
+        5-bit ``i_new_max``/``i_new_min`` of every coded FAP, 0..31; None = the smallest
+        range that holds each intra frame's values (cheapest).
     p_range : int or None
         5-bit ``p_new_max``/``p_new_min`` of every coded FAP (inter differences up to
         ``p_range * 60 / fap_quant`` steps); None = the standard's default table. A frame
@@ -729,6 +745,8 @@ class EncoderOptions:
     interpolate: bool = False
     frame_rate: float = 25.0
     plane_start_codes: str = "intra"
+    mask_types: tuple[int, ...] | None = None
+    i_range: int | None = None
     p_range: int | None = 2
     gender: int = 0
 
@@ -755,15 +773,36 @@ class EncoderOptions:
             not isinstance(self.p_range, int) or not 1 <= self.p_range <= 31
         ):
             raise ValueError(f"p_range must be None or an int in 1..31, got {self.p_range!r}")
+        if self.i_range is not None and (
+            not isinstance(self.i_range, int) or not 0 <= self.i_range <= 31
+        ):
+            raise ValueError(f"i_range must be None or an int in 0..31, got {self.i_range!r}")
+        if self.mask_types is not None:
+            types = tuple(self.mask_types)
+            if len(types) != 10 or any(t not in (0, 1, 2, 3) for t in types):
+                raise ValueError(f"mask_types must be 10 values in 0..3, got {self.mask_types!r}")
+            object.__setattr__(self, "mask_types", types)
+            for g, ((first, last), t) in enumerate(zip(FAP_GROUPS, types, strict=True), 1):
+                members = {Fap(f) for f in range(first, last + 1)}
+                if t == 0 and members & mask:
+                    raise ValueError(f"mask_types[{g - 1}] is 0 but the mask has FAPs of group {g}")
+                if t == 3 and not members <= mask:
+                    raise ValueError(
+                        f"mask_types[{g - 1}] is 3 but the mask lacks FAPs of group {g}"
+                    )
         if self.gender not in (0, 1):
             raise ValueError(f"gender must be 0 or 1, got {self.gender!r}")
 
     def mask_layout(self) -> tuple[list[int], list[list[int]]]:
         """``(mask_types (10,), group_masks)`` of the mask, as sent in intra frames."""
         types, masks = [], []
-        for first, last in FAP_GROUPS:
+        for g, (first, last) in enumerate(FAP_GROUPS):
             bits = [int(Fap(f) in self.mask) for f in range(first, last + 1)]
-            if all(bits):
+            if self.mask_types is not None:
+                t = self.mask_types[g]
+                types.append(t)
+                masks.append(bits if t in (1, 2) else [])
+            elif all(bits):
                 types.append(3)
                 masks.append([])
             elif not any(bits):
@@ -779,35 +818,29 @@ class _BitWriter:
     """MSB-first bit accumulator that hands out completed bytes."""
 
     def __init__(self) -> None:
-        self.out = bytearray()
-        self.acc = 0
-        self.n_acc = 0
+        self.pending: list[int] = []
+
+    @property
+    def n_acc(self) -> int:
+        """Bits in the incomplete last byte."""
+        return len(self.pending) % 8
 
     def write(self, value: int, n: int) -> None:
-        for k in range(n - 1, -1, -1):
-            self.bit((value >> k) & 1)
-
-    def bit(self, b: int) -> None:
-        self.acc = (self.acc << 1) | b
-        self.n_acc += 1
-        if self.n_acc == 8:
-            self.out.append(self.acc)
-            self.acc = 0
-            self.n_acc = 0
+        self.pending.extend((value >> k) & 1 for k in range(n - 1, -1, -1))
 
     def bits(self, bits: Iterable[int]) -> None:
-        for b in bits:
-            self.bit(b)
+        self.pending.extend(bits)
 
     def stuffing(self) -> None:
         """``next_start_code()``: a 0 then 1s to the byte boundary (0x7F when aligned)."""
-        self.bit(0)
-        while self.n_acc:
-            self.bit(1)
+        self.pending.append(0)
+        self.pending.extend([1] * (-len(self.pending) % 8))
 
     def take(self) -> bytes:
-        data = bytes(self.out)
-        self.out.clear()
+        """Return the completed bytes and keep the incomplete last byte."""
+        n_full = len(self.pending) - len(self.pending) % 8
+        data = np.packbits(np.array(self.pending[:n_full], dtype=np.uint8)).tobytes()
+        del self.pending[:n_full]
         return data
 
 
@@ -903,6 +936,10 @@ class FbaEncoder:
         self._n_bits = 32
         self.reconstruction = None
         self._writer.write(FBA_OBJECT_START_CODE, 32)
+        if self.options.plane_start_codes == "all":
+            self._writer.stuffing()  # every chunk ends with the stuffing of the next code
+            self._n_bits += 8
+            self._aligned_for_sc = True
         return self._writer.take()
 
     def force_intra(self) -> None:
@@ -956,8 +993,10 @@ class FbaEncoder:
         for key, value in faps.items():
             f = int(key)
             if not 3 <= f <= N_FAPS:
-                raise ValueError(f"low-level FAP numbers are 3..68, got {key!r} "
-                                 "(pass FAP 1/2 as viseme=/expression=)")
+                raise ValueError(
+                    f"low-level FAP numbers are 3..68, got {key!r} "
+                    "(pass FAP 1/2 as viseme=/expression=)"
+                )
             if Fap(f) in opts.mask:
                 targets[f - 1] = int(value)
         ve = list(st.ve_prev)
@@ -970,8 +1009,12 @@ class FbaEncoder:
             if Fap.EXPRESSION not in opts.mask:
                 raise ValueError("expression given but Fap.EXPRESSION is not in the encoder mask")
             _check_ve(expression, 3)
-            ve[3:7] = [expression.select1, expression.intensity1, expression.select2,
-                       expression.intensity2]
+            ve[3:7] = [
+                expression.select1,
+                expression.intensity1,
+                expression.select2,
+                expression.intensity2,
+            ]
         if not isinstance(n_skip, int) or not 0 <= n_skip <= 100000:
             raise ValueError(f"n_skip must be an int in 0..100000, got {n_skip!r}")
         defbits = (
@@ -979,16 +1022,17 @@ class FbaEncoder:
             expression.init_face if expression is not None else st.init_face,
             expression.defbit if expression is not None else st.expression_def,
         )
-        intra = (force_intra or self._force or self._since_intra >= opts.intra_period)
+        intra = force_intra or self._force or self._since_intra >= opts.intra_period
         frame: _FrameBits | None = None
         if not intra:
             frame = self._p_frame(targets, ve, defbits, n_skip)
         if frame is None:
             frame = self._i_frame(targets, ve, defbits, n_skip)
             intra = True
+        st = self._state  # an intra frame replaces the state
         st.viseme_def, st.init_face, st.expression_def = defbits
         pts = st.advance_pts(n_skip)
-        self.reconstruction = st.frame(self._n_frames, pts, intra)
+        self.reconstruction = st.frame(self._n_frames, pts, intra, n_skip=n_skip)
         self._n_frames += 1
         self._since_intra = 1 if intra else self._since_intra + 1
         self._force = False
@@ -1096,6 +1140,9 @@ class FbaEncoder:
         for attempt in range(64):
             st = _copy_ranges(saved)
             st.begin_intra_ranges(q)
+            rate16 = int(opts.frame_rate * 16)
+            st.set_frame_rate(rate16 // 16, rate16 % 16, 0)
+            st.is_time_code = 0
             st.set_mask(mask_types, group_masks)
             # tables: tight intra ranges for this frame's values, fixed inter ranges
             qvals: dict[int, int] = {}
@@ -1105,8 +1152,11 @@ class FbaEncoder:
                 if not st.mask[i]:
                     continue
                 qv = _quant(targets[i], _QP[i] * q)
-                vmax = _v_for(max(qv, 0), q)
-                vmin = _v_for(max(-qv, 0), q)
+                if opts.i_range is None:
+                    vmax = _v_for(max(qv, 0), q)
+                    vmin = _v_for(max(-qv, 0), q)
+                else:
+                    vmax = vmin = opts.i_range
                 if attempt and bumps < attempt and vmax < 31:
                     # look-ahead retry: a different alphabet gives different bits
                     vmax += 1
@@ -1166,8 +1216,10 @@ class FbaEncoder:
                 st.n_intra = saved.n_intra + 1
                 self._state = st
                 return fb
-        raise FbaError("could not code an intra frame that the reference decoder reads back "
-                       "(zero-run look-ahead); try another fap_quant")
+        raise FbaError(
+            "could not code an intra frame that the reference decoder reads back "
+            "(zero-run look-ahead); try another fap_quant"
+        )
 
     @staticmethod
     def _i_ve(enc: ArithEncoder, st: _FapState, k: int) -> None:
@@ -1185,27 +1237,47 @@ def _check_ve(value: Viseme | Expression, first: int) -> None:
         bits = (value.init_face, value.defbit)
     for k, v in enumerate(vals, start=first):
         if not isinstance(v, int) or not 0 <= v <= _VE_MAX[k]:
-            raise ValueError(f"{type(value).__name__} field {k - first} must be an int in "
-                             f"0..{_VE_MAX[k]}, got {v!r}")
+            raise ValueError(
+                f"{type(value).__name__} field {k - first} must be an int in "
+                f"0..{_VE_MAX[k]}, got {v!r}"
+            )
     if any(b not in (0, 1) for b in bits):
         raise ValueError(f"{type(value).__name__} flag bits must be 0 or 1, got {bits}")
 
 
 def _v_for(q_abs: int, fap_quant: int) -> int:
     """Smallest 5-bit table value whose range holds ``q_abs`` quantised steps (max 31)."""
-    v = max(0, math.ceil(q_abs * _scaler(fap_quant) / RANGE_DELTA) - 1)
-    while v < 31 and _range_from_v(v, fap_quant) < q_abs:
-        v += 1
-    return v
+    # v * 60 // s >= q  <=>  v * 60 >= q * s
+    return min(31, -(-q_abs * _scaler(fap_quant) // RANGE_DELTA))
 
 
 def _copy_ranges(st: _FapState) -> _FapState:
     """Copy the persistent parts of ``st`` (ranges, timing), for an intra frame."""
     new = _FapState()
-    for name in ("i_max", "i_min", "p_max", "p_min", "ve_i_max", "ve_i_min", "ve_p_max",
-                 "ve_p_min", "ve_prev", "prev"):
+    for name in (
+        "i_max",
+        "i_min",
+        "p_max",
+        "p_min",
+        "ve_i_max",
+        "ve_i_min",
+        "ve_p_max",
+        "ve_p_min",
+        "ve_prev",
+        "prev",
+    ):
         setattr(new, name, list(getattr(st, name)))
-    for name in ("frame_rate", "seconds", "real_frame_rate", "is_time_code", "time_code_ms",
-                 "next_pts", "n_intra", "viseme_def", "init_face", "expression_def"):
+    for name in (
+        "frame_rate",
+        "seconds",
+        "real_frame_rate",
+        "is_time_code",
+        "time_code_ms",
+        "next_pts",
+        "n_intra",
+        "viseme_def",
+        "init_face",
+        "expression_def",
+    ):
         setattr(new, name, getattr(st, name))
     return new
