@@ -150,6 +150,8 @@ class FapInfo:
     @property
     def axis(self) -> int:
         """Model axis of a translational FAP: 0 = x, 1 = y, 2 = z; -1 if not translational."""
+        if self.fapu in (None, Fapu.AU):
+            return -1
         return {"up": 1, "down": 1, "left": 0, "right": 0, "forward": 2}.get(self.direction, -1)
 
     @property

@@ -50,7 +50,8 @@ def test_groups():
 
 def test_axes_and_signs():
     assert FAP_INFO[Fap.OPEN_JAW].axis == 1 and FAP_INFO[Fap.OPEN_JAW].sign == -1
-    assert FAP_INFO[Fap.STRETCH_L_CORNERLIP].axis == 0 and FAP_INFO[Fap.STRETCH_L_CORNERLIP].sign == 1
+    stretch = FAP_INFO[Fap.STRETCH_L_CORNERLIP]
+    assert stretch.axis == 0 and stretch.sign == 1
     assert FAP_INFO[Fap.STRETCH_R_CORNERLIP].sign == -1
     assert FAP_INFO[Fap.RAISE_L_I_EYEBROW].sign == 1
     assert FAP_INFO[Fap.HEAD_PITCH].axis == -1
