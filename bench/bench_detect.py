@@ -265,9 +265,9 @@ def calibrate(limit: int) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--limit", type=int, default=150,
+    ap.add_argument("--limit", type=int, default=60,
                     help="images per folder, evenly spaced (0 = all)")
-    ap.add_argument("--clip-frames", type=int, default=300, help="frames per clip (0 = all)")
+    ap.add_argument("--clip-frames", type=int, default=200, help="frames per clip (0 = all)")
     ap.add_argument("--clip-stride", type=int, default=5, help="evaluate every k-th frame")
     ap.add_argument("--spaces", default="cbcr", help="comma-separated colour spaces")
     ap.add_argument("--calibrate", action="store_true", help="fit CASCADE_BOX_GAIN and exit")

@@ -99,7 +99,8 @@ class DetectorOptions:
     motion_memory_ms : int
         A pixel counts as moving for this long after it last changed.
     min_motion_frac : float
-        A skin blob passes the motion gate when this fraction of its pixels moved recently.
+        A skin blob passes the motion gate when this fraction of the pixels in its box
+        moved recently.
     confirm_iou : float
         A skin blob and a cascade box with at least this IoU confirm each other.
     """
@@ -171,6 +172,9 @@ def _downscale(image: NDArray[np.uint8], max_side: int) -> tuple[NDArray[np.uint
     if s >= 1.0:
         return image, 1.0
     size = (max(1, round(w * s)), max(1, round(h * s)))
+    k = int(1.0 / (2.0 * s))
+    if k >= 2:  # large frames: subsample first, then average the last factor of about 2-4
+        image = image[::k, ::k]
     return cv2.resize(image, size, interpolation=cv2.INTER_AREA), size[0] / w
 
 
@@ -608,7 +612,7 @@ class FaceFinder:
         A skin blob confirmed by a cascade box (IoU >= ``confirm_iou``) gives one
         ``"combined"`` candidate (the cascade's box with the blob's in-plane angle). Cascade
         boxes without a blob are ``"cascade"`` candidates. An unconfirmed skin blob is kept
-        (``"skin"``) only if at least ``min_motion_frac`` of its pixels changed within
+        (``"skin"``) only if at least ``min_motion_frac`` of the pixels in its box changed within
         ``motion_memory_ms``; the largest blob of moving skin pixels is a ``"motion"``
         candidate unless it duplicates one already listed (IoU >= 0.5). Order: combined,
         cascade, skin, motion; by score within a source.
