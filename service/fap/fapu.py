@@ -1,0 +1,231 @@
+"""FAPU from a neutral CANDIDE-3 face, and FAPs from a tracked (animated) CANDIDE-3 face.
+
+Feature points are CANDIDE-3 vertices (``candide3/mpeg4_fdp_to_candide3.csv``, Ahlberg's
+Appendix B; the pupils 3.5/3.6 are means of four iris vertices). The FAPU use the ISO
+definitions measured on those vertices (``mpeg4/fapu.csv``), each distance / 1024:
+
+- IRISD0 = 3.1.y - 3.3.y (eyelid gap; mean of both eyes), ES0 = 3.5.x - 3.6.x,
+- ENS0 = 3.5.y - 9.15.y (pupil height above the nose bottom), MNS0 = 9.15.y - 2.2.y,
+- MW0 = 8.3.x - 8.4.x, and AU = 1e-5 rad.
+
+A translational FAP is the displacement of its feature point from the neutral face along the
+FAP's axis, positive in the direction the standard gives (``faps.FAP_INFO``), in FAPU. Head
+pitch/yaw/roll come from the tracker's rotation angles: with
+``R = Rz(rz) Ry(ry) Rx(rx)`` in the CANDIDE-3 frame (y up, +x the subject's left, +z towards
+the camera) a positive ``rx`` tips the top of the head towards the camera (head pitch *down*),
+a positive ``ry`` turns the nose to the subject's left (yaw *left*) and a positive ``rz``
+tilts the top of the head to the subject's right (roll *right*), so all three FAPs have the
+sign of the angle.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from types import MappingProxyType
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..settings import data_dir
+from .faps import FAP_INFO, Fap, Fapu
+
+__all__ = [
+    "AU_RAD",
+    "MODEL_FAPS",
+    "FapUnits",
+    "FeatureMap",
+    "fapu_from_neutral",
+    "faps_from_model",
+    "load_feature_map",
+]
+
+#: The angle unit, radians.
+AU_RAD = 1e-5
+_ROTATION_FAPS = (Fap.HEAD_PITCH, Fap.HEAD_YAW, Fap.HEAD_ROLL)
+
+
+@dataclass(frozen=True)
+class FapUnits:
+    """Facial animation parameter units of one face, in model units per FAP unit.
+
+    Attributes
+    ----------
+    irisd, es, ens, mns, mw : float
+        Neutral distances / 1024 (IRISD0, ES0, ENS0, MNS0, MW0).
+    au : float
+        Angle unit, radians (1e-5).
+    """
+
+    irisd: float
+    es: float
+    ens: float
+    mns: float
+    mw: float
+    au: float = AU_RAD
+
+    def __post_init__(self) -> None:
+        for name in ("irisd", "es", "ens", "mns", "mw", "au"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v <= 0:
+                raise ValueError(f"FAPU {name.upper()} must be positive and finite, got {v}")
+
+    def of(self, unit: Fapu) -> float:
+        """Size of one FAP unit of kind ``unit`` (model units, or radians for AU)."""
+        return float(getattr(self, unit.value.lower()))
+
+    def of_fap(self, fap: Fap | int) -> float:
+        """Size of one unit of a FAP's value (standard FAPU, not the ``.wfm`` comment)."""
+        unit = FAP_INFO[Fap(int(fap))].fapu
+        if unit is None:
+            raise ValueError(f"FAP {int(fap)} has no FAPU (visemes and expressions)")
+        return self.of(unit)
+
+    @property
+    def inter_ocular(self) -> float:
+        """Eye separation ES0 in model units (``es * 1024``)."""
+        return self.es * 1024
+
+
+@dataclass(frozen=True)
+class FeatureMap:
+    """MPEG-4 feature points on the CANDIDE-3 mesh.
+
+    Attributes
+    ----------
+    points : mapping of str to tuple of int
+        Feature point (``"2.1"``) to the vertices whose mean is that point.
+    """
+
+    points: Mapping[str, tuple[int, ...]]
+
+    def position(self, vertices: NDArray[np.float64], point: str) -> NDArray[np.float64]:
+        """Position ``(3,)`` of feature point ``point`` on ``vertices`` ``(N, 3)``."""
+        return vertices[list(self.points[point])].mean(axis=0)
+
+    def vertex_of(self, fap: Fap | int) -> tuple[int, ...]:
+        """Vertices of the feature point a FAP moves."""
+        return self.points[FAP_INFO[Fap(int(fap))].feature_point]
+
+
+@lru_cache(maxsize=4)
+def _load_feature_map(path: Path) -> FeatureMap:
+    points: dict[str, tuple[int, ...]] = {}
+    try:
+        with path.open(newline="") as fh:
+            for row in csv.DictReader(fh):
+                cell = row["candide3_vertex_ahlberg"].strip()
+                if cell and cell != "n/a":
+                    points[row["fdp"].strip()] = tuple(int(v) for v in cell.split("/"))
+    except (OSError, KeyError, ValueError) as exc:
+        raise ValueError(f"cannot read the CANDIDE-3 feature-point table {path}: {exc}") from exc
+    return FeatureMap(MappingProxyType(points))
+
+
+def load_feature_map(path: str | Path | None = None) -> FeatureMap:
+    """Load ``mpeg4_fdp_to_candide3.csv`` (default: from the data directory)."""
+    p = Path(path) if path is not None else data_dir() / "candide3" / "mpeg4_fdp_to_candide3.csv"
+    return _load_feature_map(p)
+
+
+def _translational(fmap: FeatureMap) -> tuple[Fap, ...]:
+    return tuple(
+        f for f, info in FAP_INFO.items()
+        if info.axis >= 0 and info.feature_point in fmap.points and f not in (27, 28)
+    )
+
+
+#: FAPs :func:`faps_from_model` computes: the translational FAPs whose feature point is a
+#: CANDIDE-3 vertex (jaw, lips, eyelids, eyebrows, cheeks, nose) and head rotation 48-50.
+MODEL_FAPS: tuple[Fap, ...] = tuple(
+    Fap(i) for i in (*range(3, 23), *range(31, 43), 48, 49, 50, *range(51, 65))
+)
+
+
+def fapu_from_neutral(
+    neutral_vertices: NDArray[np.float64], feature_map: FeatureMap | None = None
+) -> FapUnits:
+    """FAPU of a neutral CANDIDE-3 face.
+
+    Parameters
+    ----------
+    neutral_vertices : ndarray of shape (113, 3), float64
+        The neutral face ``s_bar + S sigma`` (model frame, before pose).
+    feature_map : FeatureMap, optional
+        Default: :func:`load_feature_map`.
+
+    Returns
+    -------
+    FapUnits
+    """
+    fm = feature_map if feature_map is not None else load_feature_map()
+    v = np.asarray(neutral_vertices, dtype=np.float64)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"neutral_vertices must have shape (N, 3), got {v.shape}")
+    p = lambda name: fm.position(v, name)  # noqa: E731
+    irisd = ((p("3.1") - p("3.3"))[1] + (p("3.2") - p("3.4"))[1]) / 2
+    es = abs((p("3.5") - p("3.6"))[0])
+    ens = (p("3.5")[1] + p("3.6")[1]) / 2 - p("9.15")[1]
+    mns = (p("9.15") - p("2.2"))[1]
+    mw = (p("8.3") - p("8.4"))[0]
+    return FapUnits(irisd=irisd / 1024, es=es / 1024, ens=ens / 1024, mns=mns / 1024,
+                    mw=mw / 1024)
+
+
+def faps_from_model(
+    neutral_vertices: NDArray[np.float64],
+    animated_vertices: NDArray[np.float64],
+    rx: float,
+    ry: float,
+    rz: float,
+    fapu: FapUnits,
+    *,
+    faps: Iterable[Fap | int] = MODEL_FAPS,
+    feature_map: FeatureMap | None = None,
+) -> dict[Fap, int]:
+    """FAP values of an animated CANDIDE-3 face.
+
+    Parameters
+    ----------
+    neutral_vertices : ndarray of shape (113, 3), float64
+        Neutral face ``s_bar + S sigma`` (model frame, before pose).
+    animated_vertices : ndarray of shape (113, 3), float64
+        Animated face ``s_bar + S sigma + A alpha`` (``TrackResult.vertices``).
+    rx, ry, rz : float
+        Head rotation, radians (``TrackResult.pose``).
+    fapu : FapUnits
+        From :func:`fapu_from_neutral` of the same neutral face.
+    faps : iterable of Fap, optional
+        The FAPs wanted (default :data:`MODEL_FAPS`).
+    feature_map : FeatureMap, optional
+
+    Returns
+    -------
+    dict of Fap to int
+        Rounded FAP values in FAPU, in the order of ``faps``.
+    """
+    fm = feature_map if feature_map is not None else load_feature_map()
+    n0 = np.asarray(neutral_vertices, dtype=np.float64)
+    n1 = np.asarray(animated_vertices, dtype=np.float64)
+    if n0.shape != n1.shape or n0.ndim != 2 or n0.shape[1] != 3:
+        raise ValueError(f"vertex arrays must both be (N, 3), got {n0.shape} and {n1.shape}")
+    angles = {Fap.HEAD_PITCH: rx, Fap.HEAD_YAW: ry, Fap.HEAD_ROLL: rz}
+    out: dict[Fap, int] = {}
+    for key in faps:
+        f = Fap(int(key))
+        info = FAP_INFO[f]
+        if f in angles:
+            value = angles[f] / fapu.au
+        elif info.axis >= 0 and info.feature_point in fm.points:
+            idx = list(fm.points[info.feature_point])
+            d = (n1[idx].mean(axis=0) - n0[idx].mean(axis=0))[info.axis]
+            value = info.sign * d / fapu.of_fap(f)
+        else:
+            raise ValueError(f"FAP {int(f)} ({info.name}) cannot be measured on CANDIDE-3")
+        if not np.isfinite(value):
+            raise ValueError(f"FAP {int(f)} is not finite ({value}); check the vertices")
+        out[f] = int(np.rint(value))
+    return out
