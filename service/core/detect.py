@@ -675,7 +675,10 @@ class FaceFinder:
             if frac >= opt.min_motion_frac:
                 skin.append(Box(full.x, full.y, full.width, full.height, full.angle, frac, "skin"))
         lone = [c for c, u in zip(cascade, used, strict=True) if not u]
-        out = combined + lone + sorted(skin, key=lambda b: -b.score)
+        def by_score(boxes: list[Box]) -> list[Box]:
+            return sorted(boxes, key=lambda b: -b.score)
+
+        out = by_score(combined) + lone + by_score(skin)
         if not first:
             moving_skin = (mask.astype(bool) & moving).astype(np.uint8)
             mb = _blobs_of(moving_skin, 1, min_area, gain, "motion")

@@ -63,6 +63,15 @@ class FaceGeometry:
             faces=_ro(wf.faces),
         )
 
+    def subset(self, idx: NDArray[np.int64]) -> FaceGeometry:
+        """The geometry restricted to the vertices ``idx`` (faces dropped)."""
+        return FaceGeometry(
+            mean=_ro(self.mean[idx]),
+            shape_basis=_ro(self.shape_basis[idx]),
+            au_basis=_ro(self.au_basis[idx]),
+            faces=_ro(np.zeros((0, 3), np.int64)),
+        )
+
     @property
     def n_vertices(self) -> int:
         """Number of vertices ``N``."""

@@ -1,0 +1,328 @@
+"""Learnt descent on gradient-orientation features (the default tracking mode).
+
+The paper's training idea — perturb the fitted parameters of training adaptations and learn
+a linear map from what the image looks like to the parameter update — applied to
+SIFT/HOG-like descriptors at projected CANDIDE-3 vertices, in a cascade of ridge
+regressions (supervised descent, Xiong & De la Torre 2013). Each stage is trained on the
+residual perturbations the previous stages leave.
+
+Updates are expressed in a pose-normalised parameter space (``to_norm_delta``), so the
+regression does not depend on where the face is, how large or how rolled.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from .face import AU, N_POSE, SU, FaceGeometry
+from .features import FrameSpec, face_frame, orientation_maps, sample_descriptors
+
+__all__ = [
+    "SdmStage",
+    "SdmOptions",
+    "to_norm_delta",
+    "apply_norm_delta",
+    "perturb_start",
+    "extract",
+    "fit_ridge",
+    "cascade_step",
+]
+
+
+@dataclass(frozen=True)
+class SdmOptions:
+    """Training options of the descent cascade."""
+
+    n_stages: int = 4
+    n_perturb: int = 6
+    ridge_alphas: tuple[float, ...] = (0.3, 1.0, 3.0, 10.0, 30.0)
+    track_fraction: float = 0.5  # share of small, frame-to-frame perturbations
+    calibrated_fraction: float = 0.5  # share of starts with the person's true shape units
+    reframe: bool = False  # recompute the frame at every stage (slower, see BENCHMARKS)
+
+    def __post_init__(self) -> None:
+        if self.n_stages < 1 or self.n_perturb < 1:
+            raise ValueError("SdmOptions: n_stages and n_perturb must be >= 1")
+
+
+@dataclass(frozen=True)
+class SdmStage:
+    """One linear stage: ``delta = (phi - mu) @ weights + bias``."""
+
+    mu: NDArray[np.float32]  # (D,)
+    weights: NDArray[np.float32]  # (D, 27)
+    bias: NDArray[np.float32]  # (27,)
+    alpha: float
+
+
+def to_norm_delta(th_from: NDArray[np.float64], th_to: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Update from ``th_from`` to ``th_to`` in pose-normalised coordinates, ``(..., 27)``."""
+    d = th_to - th_from
+    out = d.copy()
+    rz = th_from[..., 2]
+    s = th_from[..., 5]
+    c, sn = np.cos(rz), np.sin(rz)
+    dx, dy = d[..., 3], d[..., 4]
+    out[..., 3] = (c * dx - sn * dy) / s
+    out[..., 4] = (sn * dx + c * dy) / s
+    out[..., 5] = np.log(th_to[..., 5] / s)
+    return out
+
+
+def apply_norm_delta(th: NDArray[np.float64], n: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Inverse of :func:`to_norm_delta`: ``th`` moved by the normalised update ``n``."""
+    out = th + n
+    rz = th[..., 2]
+    s = th[..., 5]
+    c, sn = np.cos(rz), np.sin(rz)
+    out[..., 3] = th[..., 3] + s * (c * n[..., 3] + sn * n[..., 4])
+    out[..., 4] = th[..., 4] + s * (-sn * n[..., 3] + c * n[..., 4])
+    out[..., 5] = s * np.exp(n[..., 5])
+    return out
+
+
+def perturb_start(
+    theta_gt: NDArray[np.float64],
+    su_mean: NDArray[np.float64],
+    rng: np.random.Generator,
+    *,
+    track: bool,
+    calibrated: bool,
+) -> NDArray[np.float64]:
+    """A start for the search: the true pose moved as in tracking or after a detection.
+
+    Shape units start at the population mean (or at the true ones when ``calibrated``),
+    action units at zero.
+    """
+    th = theta_gt.copy()
+    s = theta_gt[5]
+    if track:  # frame-to-frame motion
+        dt = rng.normal(0, 0.05, 2)
+        ds = rng.normal(0, 0.04)
+        drot = rng.normal(0, [0.06, 0.08, 0.05])
+        th[0:3] = theta_gt[0:3] + drot
+    else:  # detector start: frontal, loose position and size
+        dt = rng.normal(0, 0.12, 2)
+        ds = rng.normal(0, 0.12)
+        th[0:2] = 0.0
+        th[2] = theta_gt[2] + rng.normal(0, 0.12)
+    th[3:5] = theta_gt[3:5] + dt * s
+    th[5] = s * np.exp(ds)
+    th[SU] = theta_gt[SU] if calibrated else su_mean
+    th[AU] = 0.0
+    return th
+
+
+def extract(
+    grey: NDArray[np.uint8],
+    lgeom: FaceGeometry,
+    spec: FrameSpec,
+    theta: NDArray[np.float64],
+    frame: tuple[NDArray[np.float32], NDArray[np.float64]] | None = None,
+) -> tuple[NDArray[np.float32], tuple[NDArray[np.float32], NDArray[np.float64]]]:
+    """Feature vector of ``theta`` on ``grey`` and the (maps, affine) frame it used.
+
+    Parameters
+    ----------
+    grey : ndarray of shape (H, W), uint8
+    lgeom : FaceGeometry
+        The geometry of the K landmark vertices at which descriptors are sampled
+        (``FaceGeometry.subset``).
+    spec : FrameSpec
+    theta : ndarray of shape (27,), float64
+    frame : (maps, affine), optional
+        Orientation maps of an earlier frame to reuse.
+
+    Returns
+    -------
+    phi : ndarray of shape (K * desc_len,), float32
+    frame : (maps, affine)
+    """
+    if frame is None:
+        f, aff = face_frame(grey, spec, theta[:N_POSE])
+        frame = (orientation_maps(f, spec), aff)
+    maps, aff = frame
+    p = lgeom.project(theta)
+    pf = p @ aff[:, :2].T + aff[:, 2]
+    return sample_descriptors(maps, spec, pf).ravel(), frame
+
+
+class RidgeSolver:
+    """Ridge regressions ``y ~ (x - mu) @ w + b`` for many strengths from one Gram matrix.
+
+    ``lambda = alpha * mean(diag(gram))``; the Gram matrix is diagonalised once, so each
+    further ``alpha`` costs one matrix product.
+    """
+
+    def __init__(self, x: NDArray[np.float32], y: NDArray[np.float64]) -> None:
+        self.mu = x.mean(0)
+        xc = x - self.mu
+        gram = (xc.T @ xc).astype(np.float64)
+        self.scale = float(np.trace(gram)) / gram.shape[0]
+        self.evals, self.evecs = np.linalg.eigh(gram)
+        self.b = y.mean(0)
+        rhs = (xc.T @ (y - self.b).astype(np.float32)).astype(np.float64)
+        self.proj = self.evecs.T @ rhs
+
+    def solve(self, alpha: float) -> tuple[NDArray[np.float32], NDArray[np.float32],
+                                           NDArray[np.float32]]:
+        """``(mu, w, b)`` for one strength."""
+        lam = alpha * self.scale
+        w = self.evecs @ (self.proj / (self.evals + lam)[:, None])
+        return self.mu.astype(np.float32), w.astype(np.float32), self.b.astype(np.float32)
+
+
+def fit_ridge(
+    x: NDArray[np.float32], y: NDArray[np.float64], alpha: float
+) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
+    """Ridge regression ``y ~ (x - mu) @ w + b`` with ``lambda = alpha * mean diag``."""
+    return RidgeSolver(x, y).solve(alpha)
+
+
+def cascade_step(stage: SdmStage, phi: NDArray[np.float32]) -> NDArray[np.float64]:
+    """Normalised update predicted by one stage from a feature vector (or a batch)."""
+    return ((phi - stage.mu) @ stage.weights + stage.bias).astype(np.float64)
+
+
+@dataclass
+class _Sample:
+    img: int
+    theta: NDArray[np.float64]
+    frame: tuple[NDArray[np.float32], NDArray[np.float64]] | None = None
+
+
+def train_cascade(
+    greys: Sequence[NDArray[np.uint8]],
+    thetas: Sequence[NDArray[np.float64]],
+    persons: Sequence[str],
+    geom: FaceGeometry,
+    spec: FrameSpec,
+    landmarks: NDArray[np.int64],
+    su_mean: NDArray[np.float64],
+    options: SdmOptions,
+    rng: np.random.Generator,
+    *,
+    eval_vertices: NDArray[np.int64],
+    progress: Callable[[str], None] | None = None,
+) -> tuple[list[SdmStage], list[dict[str, float]], tuple[NDArray[np.float32], NDArray]]:
+    """Train the cascade; ridge strength per stage chosen on held-out persons.
+
+    Returns
+    -------
+    stages : list of SdmStage
+    report : list of dict
+        Per stage: chosen alpha, validation point error before and after (fraction of the
+        model's inter-ocular distance).
+    final : (features (n, D) float32, errors (n,) float64)
+        Features at each sample's final estimate and its true point error.
+    """
+    n_img = len(greys)
+    samples: list[_Sample] = []
+    for i in range(n_img):
+        for _ in range(options.n_perturb):
+            track = rng.random() < options.track_fraction
+            calib = rng.random() < options.calibrated_fraction
+            samples.append(
+                _Sample(i, perturb_start(thetas[i], su_mean, rng, track=track, calibrated=calib))
+            )
+    uniq = sorted(set(persons))
+    val_persons = set(rng.choice(uniq, size=max(1, len(uniq) // 10), replace=False).tolist())
+    is_val = np.array([persons[s.img] in val_persons for s in samples])
+    gt = np.stack([thetas[s.img] for s in samples])
+    stages: list[SdmStage] = []
+    report: list[dict[str, float]] = []
+    lgeom = geom.subset(landmarks)
+    d_len = len(landmarks) * spec.desc_len
+    for k in range(options.n_stages):
+        x = np.empty((len(samples), d_len), np.float32)
+        for j, s in enumerate(samples):
+            frame = None if options.reframe else s.frame
+            x[j], fr = extract(greys[s.img], lgeom, spec, s.theta, frame)
+            if not options.reframe:
+                s.frame = fr
+            if progress and j % 2000 == 0:
+                progress(f"stage {k + 1}/{options.n_stages}: features {j}/{len(samples)}")
+        cur = np.stack([s.theta for s in samples])
+        y = to_norm_delta(cur, gt)
+        tr = ~is_val
+        best: tuple[float, float, SdmStage] | None = None
+        err0 = _point_error(geom, cur[is_val], gt[is_val], eval_vertices)
+        solver = RidgeSolver(x[tr], y[tr])
+        for alpha in options.ridge_alphas:
+            mu, w, b = solver.solve(alpha)
+            st = SdmStage(mu, w, b, alpha)
+            pred = apply_norm_delta(cur[is_val], cascade_step(st, x[is_val]))
+            e = _point_error(geom, pred, gt[is_val], eval_vertices)
+            if best is None or e < best[0]:
+                best = (e, alpha, st)
+        assert best is not None
+        # refit on everything with the chosen alpha
+        mu, w, b = fit_ridge(x, y, best[1])
+        st = SdmStage(mu, w, b, best[1])
+        for arr in (st.mu, st.weights, st.bias):
+            arr.setflags(write=False)
+        stages.append(st)
+        new = apply_norm_delta(cur, cascade_step(st, x))
+        for j, s in enumerate(samples):
+            s.theta = new[j]
+        report.append(
+            {"stage": k + 1, "alpha": best[1], "val_error_before": err0, "val_error_after": best[0]}
+        )
+        if progress:
+            progress(f"stage {k + 1}: alpha {best[1]}, val error {err0:.4f} -> {best[0]:.4f}")
+    return stages, report
+
+
+def _point_error(
+    geom: FaceGeometry, th: NDArray[np.float64], gt: NDArray[np.float64], verts: NDArray[np.int64]
+) -> float:
+    """Mean landmark distance over the model inter-ocular distance (0.94 model units)."""
+    errs = []
+    for a, b in zip(th, gt, strict=True):
+        pa = geom.project(a, verts)
+        pb = geom.project(b, verts)
+        errs.append(np.linalg.norm(pa - pb, axis=1).mean() / (0.94 * b[5]))
+    return float(np.mean(errs))
+
+
+def run_cascade(
+    grey: NDArray[np.uint8],
+    lgeom: FaceGeometry,
+    spec: FrameSpec,
+    stages: Sequence[SdmStage],
+    theta0: NDArray[np.float64],
+    *,
+    reframe: bool = False,
+    fixed_su: bool = False,
+) -> tuple[NDArray[np.float64], NDArray[np.float32]]:
+    """Apply the cascade from ``theta0``.
+
+    Returns
+    -------
+    theta : ndarray of shape (27,), float64
+        The final estimate.
+    phi : ndarray of shape (D,), float32
+        Features at the final estimate (in the last frame), for the fit-quality estimate.
+    """
+    th = theta0.copy()
+    frame = None
+    for st in stages:
+        phi, frame = extract(grey, lgeom, spec, th, None if reframe else frame)
+        n = cascade_step(st, phi)
+        if fixed_su:
+            n[SU] = 0.0
+        th = apply_norm_delta(th, n)
+    phi, _ = extract(grey, lgeom, spec, th, frame)
+    return th, phi
+
+
+def to_grey(image: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """Grey view of a BGR or grey uint8 image."""
+    if image.ndim == 2:
+        return image
+    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)

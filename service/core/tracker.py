@@ -1,0 +1,373 @@
+"""Per-session face tracker (VIDEO mode) over a shared, frozen ``ActiveModel``.
+
+``Tracker.track(image, timestamp_ms)`` is temporal: the previous frame's pose starts the
+next search and timestamps must increase. ``Tracker.detect(image)`` is stateless.
+
+Only the pose is carried from frame to frame; shape units restart from the person's
+calibrated shape (or the population mean until calibrated) and action units from zero on
+every frame, so small biases cannot pile up (see docs/tracker.md).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .face import AU, N_POSE, SU
+from .model import ActiveModel
+from .sdm import run_cascade, to_grey
+from .types import Box, Pose, TrackResult, TrackStatus
+
+__all__ = ["Tracker", "TrackerOptions", "Calibration", "Candidate"]
+
+Finder = Callable[[NDArray[np.uint8], int], list[Box]]
+
+
+@dataclass(frozen=True)
+class TrackerOptions:
+    """Options of a tracker.
+
+    Attributes
+    ----------
+    mode : str
+        ``"default"`` (learnt descent on gradient features) or ``"paper"`` (Ahlberg 2002).
+    colour : str
+        Texture of the paper mode: ``"rgb"`` or ``"grey"``.
+    calibration_frames : int
+        Good frames whose shape-unit estimates are averaged into the person's shape.
+    max_bad_frames : int
+        Consecutive badly fitted frames before re-detection (``recovering``).
+    lost_after_frames : int
+        Frames in ``recovering`` without an accepted candidate before ``lost``.
+    max_candidates : int
+        Detector candidates tried per re-detection.
+    refine_passes : int
+        Extra cascade passes after a detection start.
+    """
+
+    mode: str = "default"
+    colour: str = "rgb"
+    calibration_frames: int = 30
+    max_bad_frames: int = 2
+    lost_after_frames: int = 10
+    max_candidates: int = 3
+    refine_passes: int = 1
+    min_scale_px: float = 8.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("default", "paper"):
+            raise ValueError(f"mode must be 'default' or 'paper', got {self.mode!r}")
+        if self.colour not in ("rgb", "grey"):
+            raise ValueError(f"colour must be 'rgb' or 'grey', got {self.colour!r}")
+        if self.calibration_frames < 0 or self.max_bad_frames < 1 or self.lost_after_frames < 1:
+            raise ValueError("calibration_frames >= 0, max_bad_frames and lost_after_frames >= 1")
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """A person's fitted static shape, reusable for the next session."""
+
+    shape_units: tuple[float, ...]
+    n_frames: int
+    model_hash: str = ""
+
+    def to_json(self) -> dict[str, object]:
+        """JSON-ready dict."""
+        return {"shape_units": list(self.shape_units), "n_frames": self.n_frames,
+                "model_hash": self.model_hash}
+
+    @classmethod
+    def from_json(cls, d: dict) -> Calibration:
+        """Parse :meth:`to_json` output; raises ValueError on bad content."""
+        try:
+            su = tuple(float(v) for v in d["shape_units"])
+            n = int(d.get("n_frames", 0))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"invalid calibration: {exc}") from None
+        if len(su) != 14 or not all(np.isfinite(su)):
+            raise ValueError("invalid calibration: shape_units must be 14 finite numbers")
+        return cls(su, n, str(d.get("model_hash", "")))
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A fitted start: where it came from, the parameters and their fit quality."""
+
+    theta: NDArray[np.float64]
+    error: float
+    source: str
+
+
+def _check_image(image: object) -> NDArray[np.uint8]:
+    if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
+        raise ValueError("image must be a uint8 numpy array (H, W) or (H, W, 3)")
+    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
+        raise ValueError(f"image must be (H, W) grey or (H, W, 3) BGR, got shape {image.shape}")
+    if min(image.shape[:2]) < 16:
+        raise ValueError(f"image too small: {image.shape[1]}x{image.shape[0]}")
+    return image
+
+
+def cascade_finder(image: NDArray[np.uint8], timestamp_ms: int) -> list[Box]:
+    """Stateless face finder: OpenCV's frontal Haar cascade."""
+    from .detect import detect_cascade
+
+    return detect_cascade(image)
+
+
+@dataclass
+class Tracker:
+    """One session's tracker. Mutable and not thread-safe; the model is shared.
+
+    Parameters
+    ----------
+    model : ActiveModel
+    options : TrackerOptions
+    calibration : Calibration or dict, optional
+        A saved calibration: its shape units are used from the first frame.
+    finder : callable, optional
+        ``finder(image, timestamp_ms) -> list[Box]`` best first; the Haar cascade when
+        omitted.
+    """
+
+    model: ActiveModel
+    options: TrackerOptions = field(default_factory=TrackerOptions)
+    calibration_in: Calibration | dict | None = None
+    finder: Finder | None = None
+    _theta: NDArray[np.float64] | None = field(default=None, init=False, repr=False)
+    _last_ts: int | None = field(default=None, init=False, repr=False)
+    _bad: int = field(default=0, init=False, repr=False)
+    _recovering: int = field(default=0, init=False, repr=False)
+    _su_samples: list = field(default_factory=list, init=False, repr=False)
+    _su: NDArray[np.float64] | None = field(default=None, init=False, repr=False)
+    _calibration: Calibration | None = field(default=None, init=False, repr=False)
+    _status: TrackStatus = field(default=TrackStatus.DETECTING, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.options.mode == "paper" and not self.model.paper:
+            raise ValueError("this model has no paper-mode active model (rebuild with paper=True)")
+        cal = self.calibration_in
+        if isinstance(cal, dict):
+            cal = Calibration.from_json(cal)
+        if cal is not None:
+            self._calibration = cal
+            self._su = np.array(cal.shape_units)
+        if self.finder is None:
+            self.finder = cascade_finder
+
+    # -- public API ------------------------------------------------------------------------
+
+    @property
+    def status(self) -> TrackStatus:
+        """The state reported with the last frame."""
+        return self._status
+
+    @property
+    def shape_units(self) -> NDArray[np.float64]:
+        """The person's shape units: calibrated, or the population mean."""
+        return self.model.su_mean.copy() if self._su is None else self._su.copy()
+
+    @property
+    def neutral_vertices(self) -> NDArray[np.float64] | None:
+        """The person's neutral face ``s_bar + S sigma`` (113, 3); None before calibration."""
+        if self._su is None:
+            return None
+        return self.model.geom.vertices(self._su, np.zeros(self.model.geom.au_basis.shape[2]))
+
+    def calibration(self) -> dict | None:
+        """The person's calibration as JSON, once fitted (None before)."""
+        return None if self._calibration is None else self._calibration.to_json()
+
+    def recalibrate(self) -> None:
+        """Fit the shape units again from the next good frames."""
+        self._su = None
+        self._calibration = None
+        self._su_samples.clear()
+
+    def reset(self) -> None:
+        """Forget the face and the timestamps (the calibration is kept)."""
+        self._theta = None
+        self._last_ts = None
+        self._bad = 0
+        self._recovering = 0
+        self._status = TrackStatus.DETECTING
+
+    def detect(self, image: NDArray[np.uint8]) -> TrackResult:
+        """Stateless: find and fit a face in one image."""
+        image = _check_image(image)
+        t0 = time.perf_counter()
+        grey = to_grey(image)
+        cand = self._best_detection(image, grey, 0)
+        ms = (time.perf_counter() - t0) * 1e3
+        if cand is None or cand.error > self.model.error_threshold:
+            return TrackResult(TrackStatus.LOST, 0, ms=ms)
+        return self._result(TrackStatus.TRACKING, 0, cand.theta, cand.error,
+                            self.options.refine_passes + 1, ms)
+
+    def track(self, image: NDArray[np.uint8], timestamp_ms: int) -> TrackResult:
+        """Track one video frame.
+
+        Parameters
+        ----------
+        image : ndarray of shape (H, W, 3) or (H, W), uint8
+            BGR or grey frame.
+        timestamp_ms : int
+            Must be greater than the previous frame's.
+
+        Raises
+        ------
+        ValueError
+            For a bad image or a timestamp that does not increase.
+        """
+        image = _check_image(image)
+        ts = int(timestamp_ms)
+        if self._last_ts is not None and ts <= self._last_ts:
+            raise ValueError(
+                f"timestamp_ms must increase: got {ts} after {self._last_ts}"
+            )
+        self._last_ts = ts
+        t0 = time.perf_counter()
+        grey = to_grey(image)
+        thr = self.model.error_threshold
+        n_iters = 0
+        if self._theta is None:
+            cand = self._best_detection(image, grey, ts)
+            n_iters = self.options.refine_passes + 1
+            if cand is not None and cand.error <= thr:
+                self._accept(cand.theta, cand.error)
+                status = TrackStatus.TRACKING
+            else:
+                status = TrackStatus.LOST if self._status in (
+                    TrackStatus.LOST, TrackStatus.RECOVERING) else TrackStatus.DETECTING
+                self._status = status
+                return TrackResult(status, ts, ms=(time.perf_counter() - t0) * 1e3)
+        else:
+            th, err, n_iters = self._fit(image, grey, self._start(self._theta))
+            ok = err <= thr and self._plausible(th, grey.shape)
+            if ok:
+                self._bad = 0
+                self._recovering = 0
+                self._accept(th, err)
+                status = TrackStatus.TRACKING
+            else:
+                self._bad += 1
+                status = TrackStatus.TRACKING if self._bad < self.options.max_bad_frames \
+                    else TrackStatus.RECOVERING
+                if status is TrackStatus.RECOVERING:
+                    best = self._best_detection(image, grey, ts,
+                                                current=Candidate(th, err, "track"))
+                    if best is not None and best.error <= thr:
+                        self._bad = 0
+                        self._recovering = 0
+                        self._accept(best.theta, best.error)
+                        th, err = best.theta, best.error
+                        status = TrackStatus.TRACKING
+                    else:
+                        self._recovering += 1
+                        if self._recovering >= self.options.lost_after_frames:
+                            self._theta = None
+                            self._status = TrackStatus.LOST
+                            return TrackResult(TrackStatus.LOST, ts,
+                                               ms=(time.perf_counter() - t0) * 1e3)
+                if status is not TrackStatus.TRACKING and self._plausible(th, grey.shape):
+                    self._theta = th  # keep following while it is still plausible
+                    self._last_err = err
+                elif status is TrackStatus.TRACKING and self._bad:
+                    self._theta = th
+                    self._last_err = err
+        self._status = status
+        assert self._theta is not None
+        return self._result(status, ts, self._theta, self._last_err, n_iters,
+                            (time.perf_counter() - t0) * 1e3)
+
+    # -- internals ---------------------------------------------------------------------------
+
+    _last_err: float = field(default=float("nan"), init=False, repr=False)
+
+    def _start(self, prev: NDArray[np.float64]) -> NDArray[np.float64]:
+        th = prev.copy()
+        th[SU] = self.shape_units
+        th[AU] = 0.0
+        return th
+
+    def _fit(self, image: NDArray[np.uint8], grey: NDArray[np.uint8],
+             theta0: NDArray[np.float64]) -> tuple[NDArray[np.float64], float, int]:
+        m = self.model
+        if self.options.mode == "paper":
+            from .aam import search
+
+            aam = m.paper[self.options.colour]  # type: ignore[index]
+            th0 = theta0.copy()
+            th0[SU] = aam.su
+            res = search(aam, image, m.geom, th0, au_lo=m.au_lo, au_hi=m.au_hi)
+            return res.theta, res.error, res.n_iters
+        fixed = self._su is not None
+        th, phi = run_cascade(grey, m.lgeom, m.spec, m.stages, theta0, fixed_su=fixed)
+        th[AU] = np.clip(th[AU], m.au_lo, m.au_hi)
+        lim = 3.0 * m.su_sd
+        th[SU] = np.clip(th[SU], m.su_mean - lim, m.su_mean + lim)
+        return th, m.quality.predict(phi), len(m.stages)
+
+    def _fit_from(self, image, grey, theta0) -> Candidate:
+        th, err, _ = self._fit(image, grey, theta0)
+        for _ in range(self.options.refine_passes):
+            th2, err2, _ = self._fit(image, grey, self._start(th))
+            if err2 <= err or not np.isfinite(err):
+                th, err = th2, err2
+        if not self._plausible(th, grey.shape):
+            err = float("inf")
+        return Candidate(th, err, "detect")
+
+    def _best_detection(self, image, grey, ts: int, current: Candidate | None = None
+                        ) -> Candidate | None:
+        assert self.finder is not None
+        boxes = self.finder(image, ts)[: self.options.max_candidates]
+        cands = [] if current is None else [current]
+        for b in boxes:
+            th0 = self.model.pose_from_box(b.x, b.y, b.width, b.angle)
+            th0[SU] = self.shape_units
+            c = self._fit_from(image, grey, th0)
+            cands.append(Candidate(c.theta, c.error, b.source))
+        if not cands:
+            return None
+        return min(cands, key=lambda c: c.error)
+
+    def _plausible(self, th: NDArray[np.float64], shape: tuple[int, ...]) -> bool:
+        h, w = shape[:2]
+        s = th[5]
+        if not np.all(np.isfinite(th)) or s < self.options.min_scale_px or s > 2 * max(h, w):
+            return False
+        if abs(th[0]) > 1.0 or abs(th[1]) > 1.2:
+            return False
+        return -0.5 * s < th[3] < w + 0.5 * s and -0.5 * s < th[4] < h + 0.5 * s
+
+    def _accept(self, th: NDArray[np.float64], err: float) -> None:
+        self._theta = th
+        self._last_err = err
+        n_cal = self.options.calibration_frames
+        if self._su is None and n_cal > 0:
+            # near-neutral, well-fitted frames calibrate the person's shape
+            if err <= 0.8 * self.model.error_threshold and np.all(np.abs(th[AU]) < 0.5):
+                self._su_samples.append(th[SU].copy())
+            if len(self._su_samples) >= n_cal:
+                su = np.median(np.stack(self._su_samples), axis=0)
+                self._su = su
+                self._calibration = Calibration(tuple(float(v) for v in su),
+                                                len(self._su_samples),
+                                                str(self.model.info.get("data_hash", "")))
+
+    def _result(self, status: TrackStatus, ts: int, th: NDArray[np.float64], err: float,
+                n_iters: int, ms: float) -> TrackResult:
+        g = self.model.geom
+        verts = g.vertices(th[SU], th[AU])
+        from .face import project_points
+
+        pts = project_points(verts, th[:N_POSE])
+        return TrackResult(status=status, timestamp_ms=ts, pose=Pose.from_array(th[:N_POSE]),
+                           action_units=th[AU].copy(), shape_units=th[SU].copy(), points=pts,
+                           vertices=verts, error=float(err), n_iters=int(n_iters),
+                           converged=bool(err <= self.model.error_threshold), ms=ms)
