@@ -21,7 +21,7 @@ sign of the angle.
 from __future__ import annotations
 
 import csv
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -30,6 +30,8 @@ from types import MappingProxyType
 import numpy as np
 from numpy.typing import NDArray
 
+from ..core.candide import Wireframe
+from ..core.types import AU_NAMES
 from ..settings import data_dir
 from .faps import FAP_INFO, Fap, Fapu
 
@@ -40,6 +42,7 @@ __all__ = [
     "FeatureMap",
     "fapu_from_neutral",
     "faps_from_model",
+    "faps_from_track_record",
     "load_feature_map",
 ]
 
@@ -229,3 +232,45 @@ def faps_from_model(
             raise ValueError(f"FAP {int(f)} is not finite ({value}); check the vertices")
         out[f] = int(np.rint(value))
     return out
+
+
+def faps_from_track_record(
+    record: Mapping[str, object],
+    wireframe: Wireframe,
+    fapu: FapUnits | None = None,
+    *,
+    faps: Iterable[Fap | int] = MODEL_FAPS,
+    feature_map: FeatureMap | None = None,
+) -> dict[Fap, int]:
+    """FAPs of one line of the tracker's JSON-lines output.
+
+    Parameters
+    ----------
+    record : mapping
+        ``TrackResult.to_json()``: ``pose`` (``rx``, ``ry``, ``rz``), ``action_units``
+        (names of ``service.core.types.AU_NAMES``) and, when present, ``shape_units``
+        (14 values; otherwise the mean shape is the neutral face).
+    wireframe : Wireframe
+    fapu : FapUnits, optional
+        Default: measured on the neutral face of the record.
+    faps : iterable of Fap, optional
+    feature_map : FeatureMap, optional
+
+    Returns
+    -------
+    dict of Fap to int
+    """
+    fm = feature_map if feature_map is not None else load_feature_map()
+    pose = record.get("pose", {})
+    aus = record.get("action_units", {})
+    if not isinstance(pose, Mapping) or not isinstance(aus, Mapping):
+        raise ValueError("a track record needs 'pose' and 'action_units' objects")
+    alpha = np.array([float(aus.get(name, 0.0)) for name in AU_NAMES])  # type: ignore[arg-type]
+    neutral = wireframe.vertices
+    sigma = record.get("shape_units")
+    if isinstance(sigma, Sequence) and len(sigma) == len(wireframe.shape_units):
+        neutral = neutral + wireframe.shape_basis() @ np.asarray(sigma, dtype=np.float64)
+    animated = neutral + wireframe.animation_basis() @ alpha
+    fu = fapu if fapu is not None else fapu_from_neutral(neutral, fm)
+    angles = [float(pose.get(k, 0.0)) for k in ("rx", "ry", "rz")]  # type: ignore[arg-type]
+    return faps_from_model(neutral, animated, *angles, fu, faps=faps, feature_map=fm)
