@@ -194,9 +194,11 @@ def _next_encoded(frames: Any, enc: FrameEncoding, quality: int) -> tuple[bytes,
 
 def write_fap(path: Path, frames: list[dict[int, int]], fps: float) -> None:
     """Write an ASCII ``.fap`` file with the service.fap.fapfile writer."""
-    from service.fap import fapfile
+    from service.fap.fapfile import FapFrame, FapSequence
+    from service.fap.fapfile import write_fap as write
 
-    fapfile.write_fap(path, frames, fps=fps)
+    seq = FapSequence(tuple(FapFrame(i, f) for i, f in enumerate(frames)), frame_rate=fps)  # type: ignore[arg-type]
+    write(path, seq)
 
 
 def _stderr(line: str) -> None:

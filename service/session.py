@@ -99,7 +99,7 @@ class TrackingSession:
 
         self.options = opts = options or SessionOptions()
         calibration = dict(opts.calibration) if opts.calibration else None
-        self._tracker = Tracker(model, TrackerOptions(), calibration=calibration)
+        self._tracker = Tracker(model, TrackerOptions(), calibration)
         enc: dict[str, Any] = {
             "frame_rate": max(1, round(opts.fps * 16)) / 16,  # the stream codes 1/16 fps
             "plane_start_codes": "intra",  # resume splices rely on the intra start codes
@@ -208,9 +208,12 @@ class TrackingSession:
     def _map_faps(self, result: TrackResult) -> dict[int, int] | None:
         from service.fap.fapu import faps_from_model, fapu_from_neutral
 
-        neutral = self._tracker.neutral_vertices
-        if neutral is None or result.vertices.shape[0] == 0:
+        if result.vertices.shape[0] == 0:
             return None
+        neutral = self._tracker.neutral_vertices
+        if neutral is None:  # not calibrated yet: the population's mean neutral face
+            geom = self._tracker.model.geom
+            neutral = geom.vertices(self._tracker.shape_units, np.zeros(geom.au_basis.shape[2]))
         if self._neutral is None or not np.array_equal(neutral, self._neutral):
             self._neutral = np.array(neutral, copy=True)
             self._fapu = fapu_from_neutral(self._neutral)

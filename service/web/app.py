@@ -476,10 +476,10 @@ class _Connection:
             except ValueError as exc:
                 await self._error(ErrorCode.EMPTY_MESSAGE, str(exc))
                 continue
-            if self.last_ts_in is not None and ts < self.last_ts_in:
+            if self.last_ts_in is not None and ts <= self.last_ts_in:
                 await self._error(
                     ErrorCode.TIMESTAMP_BACKWARDS,
-                    f"timestamp_ms {ts} is before the previous frame's {self.last_ts_in}",
+                    f"timestamp_ms must increase: {ts} after {self.last_ts_in}",
                     seq,
                 )
                 continue
@@ -608,7 +608,8 @@ def _track_frame(session: TrackingSession, spec: FrameSpec, frame: _Frame) -> _T
     try:
         out = session.track(image, frame.timestamp_ms)
     except ValueError as exc:
-        raise FrameError(ErrorCode.BAD_FRAME, f"tracker refused the frame: {exc}") from None
+        code = ErrorCode.TIMESTAMP_BACKWARDS if "timestamp" in str(exc) else ErrorCode.BAD_FRAME
+        raise FrameError(code, f"tracker refused the frame: {exc}") from None
     ms = (time.perf_counter() - t0) * 1000.0
     return _Tracked(out, ms, session.n_reinits > n_reinits, session.calibration())
 

@@ -6,6 +6,8 @@ import asyncio
 import contextlib
 import json
 import socket
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -19,22 +21,24 @@ from service.fap.fba import decode
 from service.session import SessionOptions, TrackingSession
 from service.web.protocol import CloseCode, pack_frame
 
-from .conftest import clip_path
+from .conftest import REPO, clip_path
 
 N = 50  # frames of the clip used here (keeps the suite short)
 
 
-def _bare_track(model, frames):
-    """The reference: the same frames through a TrackingSession in this process."""
+def _bare_faps(model, frames):
+    """FAPs of the same frames through a TrackingSession in this process."""
     s = TrackingSession(model, SessionOptions(fps=25.0))
     s.header()
-    out = []
-    for i, img in enumerate(frames):
-        sf = s.track(img, round(i * 1000 / 25))
-        d = sf.result.to_json(with_points=False)
-        d["faps"] = {str(k): v for k, v in sf.faps.items()}
-        out.append(d)
-    return out
+    return [
+        {str(k): v for k, v in s.track(img, round(i * 1000 / 25)).faps.items()}
+        for i, img in enumerate(frames)
+    ]
+
+
+def _facetrack(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "service.cli", *args], cwd=REPO,
+                          capture_output=True, text=True, timeout=300, check=True)  # fmt: skip
 
 
 def _stream(server, **kw):
@@ -49,15 +53,25 @@ def test_lossless_clip_matches_bare_tracker_and_fba_decodes(server, model, clip_
     assert summary.end is not None and summary.end.n_frames == N and not summary.errors
     replies = summary.replies
     assert [r["seq"] for r in replies] == list(range(N))
-    ref = _bare_track(model, clip_frames[:N])
+    # the reference: `facetrack track` on the same clip
+    track = tmp_path / "track.jsonl"
+    _facetrack("track", str(clip_path()), "--out", str(track), "--max-frames", str(N),
+               "--no-points")  # fmt: skip
+    ref = [json.loads(x) for x in track.read_text().splitlines()]
+    assert len(ref) == N
     for got, want in zip(replies, ref, strict=True):
+        assert got["timestamp_ms"] == want["timestamp_ms"]
         assert got["status"] == want["status"]
         assert got["pose"] == want["pose"]
         assert got["action_units"] == want["action_units"]
-        assert got["faps"] == want["faps"]
+        assert got["error"] == want["error"]
         assert got["n_iters"] == want["n_iters"]
+    assert [r["faps"] for r in replies] == _bare_faps(model, clip_frames[:N])
+    # the .fba the client wrote decodes, with the FAPs the replies announced
     frames = decode(fba.read_bytes())
     assert len(frames) == N
+    decoded = _facetrack("fba", "decode", str(fba)).stdout
+    assert decoded.strip()
     assert len((tmp_path / "clip.jsonl").read_text().splitlines()) == N
 
 

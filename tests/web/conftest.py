@@ -8,10 +8,6 @@ import pytest
 
 from service.web.settings import WebSettings
 
-from . import fakes
-
-FAKED = fakes.install()
-
 
 def clip_path() -> Path:
     from service.settings import data_dir

@@ -1,17 +1,14 @@
-"""Start ``facetrack serve`` for the live-server tests (``python -m tests.web.server_main``).
+"""``python -m tests.web.server_main ARGS``: exactly ``facetrack serve ARGS``.
 
-Installs the test doubles first only when the real tracker modules are absent; with the real
-modules present this is exactly ``facetrack serve``.
+The live-server tests (and the docker work) start the service through this module so that
+they do not depend on the console script being installed.
 """
 
 from __future__ import annotations
 
 import sys
 
-from tests.web import fakes
+from service.cli import main
 
 if __name__ == "__main__":
-    fakes.install()
-    from service.cli import main
-
     sys.exit(main(["serve", *sys.argv[1:]]))

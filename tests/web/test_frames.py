@@ -59,3 +59,12 @@ def test_random_bytes_never_crash(data):
 def test_frame_header_round_trip(seq, ts, payload, flags):
     got = unpack_frame(pack_frame(seq, ts, payload, flags))
     assert got[:3] == (seq, flags, ts) and bytes(got[3]) == payload
+
+
+def test_protocol_doc_schemas_are_current():
+    from pathlib import Path
+
+    from service.web.protocol import schemas_markdown
+
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "protocol.md").read_text()
+    assert schemas_markdown() in doc, "run: python -m service.web.protocol --write"

@@ -213,8 +213,10 @@ def test_timestamp_backwards(app_factory, jpegs):
         ws.send_bytes(frame(1, 999, jpegs[1]))
         msg, _ = recv_reply(ws)
         assert msg["code"] == "timestamp_backwards" and msg["seq"] == 1
-        ws.send_bytes(frame(2, 1040, jpegs[2]))
-        assert recv_reply(ws)[0]["seq"] == 2
+        ws.send_bytes(frame(2, 1000, jpegs[2]))  # equal is not increasing either
+        assert recv_reply(ws)[0]["code"] == "timestamp_backwards"
+        ws.send_bytes(frame(3, 1040, jpegs[2]))
+        assert recv_reply(ws)[0]["seq"] == 3
 
 
 def _closed_with(ws, text_or_bytes) -> WebSocketDisconnect:
