@@ -68,8 +68,9 @@ class FapFrame:
 
     @classmethod
     def from_fba(cls, frame: FbaFrame) -> FapFrame:
-        """Take the values of a decoded FBA frame."""
-        return cls(frame.index, dict(frame.faps), frame.viseme, frame.expression, frame.pts_ms)
+        """Take the values of a decoded FBA frame (left/right interpolation applied)."""
+        return cls(frame.index, frame.interpolated(), frame.viseme, frame.expression,
+                   frame.pts_ms)
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,9 @@ __all__ = [
     "FAP_INFO",
     "FAP_GROUPS",
     "N_FAPS",
+    "LR_PAIRS",
     "fap_group",
+    "partner",
 ]
 
 N_FAPS = 68
@@ -267,3 +269,27 @@ def _parse_table() -> dict[Fap, FapInfo]:
 
 #: Metadata of every FAP, keyed by ``Fap``.
 FAP_INFO: Mapping[Fap, FapInfo] = MappingProxyType(_parse_table())
+
+
+def _pairs() -> tuple[tuple[Fap, Fap], ...]:
+    out = []
+    for f in Fap:
+        name = f.name
+        for left, right in (("_L_", "_R_"), ("_LM", "_RM")):
+            if left in name:
+                out.append((f, Fap[name.replace(left, right)]))
+    return tuple(out)
+
+
+#: Left/right partner FAPs ``(left, right)``: mirror images, so equal values mean a
+#: symmetric face (FAPU and directions are mirrored, e.g. stretch_l "left", stretch_r
+#: "right").
+LR_PAIRS: tuple[tuple[Fap, Fap], ...] = _pairs()
+_PARTNER: Mapping[Fap, Fap] = MappingProxyType(
+    {a: b for a, b in LR_PAIRS} | {b: a for a, b in LR_PAIRS}
+)
+
+
+def partner(fap: Fap | int) -> Fap | None:
+    """Return the left/right partner of a FAP, or None."""
+    return _PARTNER.get(Fap(int(fap)))

@@ -29,13 +29,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .arith import AdaptiveModel, ArithDecoder, ArithEncoder, BitReader, StreamError
-from .faps import FAP_GROUPS, FAP_INFO, N_FAPS, Fap
+from .faps import FAP_GROUPS, FAP_INFO, LR_PAIRS, N_FAPS, Fap, partner
 
 __all__ = [
     "FBA_OBJECT_START_CODE",
     "FBA_OBJECT_PLANE_START_CODE",
     "FBA_OBJECT_END_CODE",
     "DEFAULT_MASK",
+    "SYMMETRIC_MASK",
     "EncoderOptions",
     "Expression",
     "FbaDecoder",
@@ -210,6 +211,21 @@ class FbaFrame:
     expression: Expression | None = None
     n_baps: int = 0
     n_skip: int = 0
+
+    def interpolated(self) -> dict[Fap, int]:
+        """Return the FAPs with left/right interpolation applied.
+
+        In a group of mask type 2 an uncoded partner of a coded FAP (``faps.LR_PAIRS``)
+        takes its value, i.e. the mirror image of the coded side.
+        """
+        out = dict(self.faps)
+        for f, v in self.faps.items():
+            other = partner(f)
+            if other is not None and other not in out and self.mask_types[
+                FAP_INFO[other].group - 1
+            ] == 2:
+                out[other] = v
+        return dict(sorted(out.items()))
 
 
 def format_frame(frame: FbaFrame) -> str:
@@ -698,6 +714,11 @@ DEFAULT_MASK: frozenset[Fap] = frozenset(
     Fap(i) for i in (*range(3, 14), *range(19, 23), *range(31, 39), 48, 49, 50, *range(51, 61))
 )
 
+#: The tracker's FAPs without the right-hand partners: with ``interpolate=True`` (mask type 2)
+#: players copy each left value to its right partner, which loses nothing for a symmetric
+#: face model and halves the bitrate.
+SYMMETRIC_MASK: frozenset[Fap] = DEFAULT_MASK - {right for _left, right in LR_PAIRS}
+
 _PSC_MODES = ("none", "intra", "all")
 
 
@@ -714,10 +735,11 @@ class EncoderOptions:
         quantisation, values are sent as they are).
     mask : frozenset of Fap
         The FAPs coded in every frame. Include ``Fap.VISEME`` / ``Fap.EXPRESSION`` to send
-        visemes / expressions.
+        visemes / expressions. Default :data:`SYMMETRIC_MASK` (the tracker's FAPs, left side
+        only: its action units are symmetric); :data:`DEFAULT_MASK` codes both sides.
     interpolate : bool
-        Mask type 2 (uncoded left/right partners are interpolated by the player) instead of
-        1 for groups that are only partly in the mask.
+        Mask type 2 (uncoded left/right partners are interpolated by the player, see
+        ``FbaFrame.interpolated``) instead of 1 for groups that are only partly in the mask.
     frame_rate : float
         Frames per second, a multiple of 1/16 in (0, 256).
     plane_start_codes : str
@@ -740,14 +762,14 @@ class EncoderOptions:
     """
 
     intra_period: int = 250
-    fap_quant: int = 8
-    mask: frozenset[Fap] = DEFAULT_MASK
-    interpolate: bool = False
+    fap_quant: int = 10
+    mask: frozenset[Fap] = SYMMETRIC_MASK
+    interpolate: bool = True
     frame_rate: float = 25.0
     plane_start_codes: str = "intra"
     mask_types: tuple[int, ...] | None = None
     i_range: int | None = None
-    p_range: int | None = 2
+    p_range: int | None = 3
     gender: int = 0
 
     def __post_init__(self) -> None:

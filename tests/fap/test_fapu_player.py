@@ -6,7 +6,7 @@ import pytest
 from service.core.candide import ActionUnit, load_wfm
 from service.fap.faps import FAP_INFO, Fap
 from service.fap.fapu import MODEL_FAPS, FapUnits, faps_from_model, fapu_from_neutral
-from service.fap.fba import DEFAULT_MASK, EncoderOptions, FbaEncoder, decode
+from service.fap.fba import DEFAULT_MASK, SYMMETRIC_MASK, EncoderOptions, FbaEncoder, decode
 from service.fap.player import FapPlayer, feature_error, render_mesh, side_by_side, write_frames
 from service.settings import candide_path
 
@@ -121,13 +121,15 @@ def test_closed_loop_au_deformation(wfm, player, seed):
     faps = faps_from_model(wfm.vertices, target, *pose, player.fapu)
     enc = FbaEncoder(EncoderOptions())  # default quantisation and mask
     data = enc.header() + enc.encode_frame(faps) + enc.end()
-    decoded = decode(data)[0].faps
+    frame = decode(data)[0]
+    assert set(frame.faps) == SYMMETRIC_MASK  # the default: left side, interpolated
+    decoded = frame.interpolated()
     assert set(decoded) == DEFAULT_MASK
     played = player.animate(decoded)
     errors = feature_error(played, target, list(decoded))
     assert errors.max() < TOL_IOD * player.fapu.inter_ocular
     rot = player.rotation(decoded)
-    assert np.allclose(rot, pose, atol=170 * 8 * 1e-5)  # one head-rotation step
+    assert np.allclose(rot, pose, atol=170 * EncoderOptions().fap_quant * 1e-5)  # one step
 
 
 def test_render_and_write(tmp_path, player):

@@ -24,6 +24,8 @@ GOLDEN_OPTIONS = EncoderOptions(
     intra_period=3,
     mask=frozenset({Fap.VISEME, Fap.OPEN_JAW, Fap.RAISE_L_I_EYEBROW, Fap.HEAD_YAW}),
     plane_start_codes="intra",
+    interpolate=False,
+    p_range=2,
 )
 GOLDEN_INPUT = [
     ({3: 100, 31: -20, 49: 3400}, Viseme(3, 7, 40, 1)),
