@@ -256,3 +256,17 @@ def test_core_imports_without_web_libraries() -> None:
         "import service.core.detect, service.core.skin\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@pytest.mark.skipif(not (_FACES / "liveportrait_driving" / "d18.mp4").exists(),
+                    reason="shared clips not available")
+def test_finder_on_static_real_frame_keeps_only_cascade_backed(model: skin.SkinModel) -> None:
+    cap = cv2.VideoCapture(str(_FACES / "liveportrait_driving" / "d18.mp4"))
+    ok, frame = cap.read()
+    cap.release()
+    assert ok
+    finder = detect.FaceFinder(model)
+    for t in (0, 33, 66):
+        cands = finder.candidates(frame, t)
+        assert all(c.source in ("combined", "cascade") for c in cands)
+    assert cands and cands[0].source in ("combined", "cascade")
