@@ -165,7 +165,7 @@ def _check_bgr(image: object, *, allow_grey: bool = False) -> NDArray[np.uint8]:
     return image
 
 
-def _downscale(image: NDArray[np.uint8], max_side: int) -> tuple[NDArray[np.uint8], float]:
+def _downscale(image: NDArray, max_side: int) -> tuple[NDArray, float]:
     """Shrink so the longer side is at most ``max_side``; returns the image and its scale."""
     h, w = image.shape[:2]
     s = min(1.0, max_side / max(h, w))
@@ -333,7 +333,7 @@ def skin_mask(
     """
     opt = _DEFAULT_OPTIONS if options is None else options
     small, s = _downscale(_check_bgr(image_bgr), opt.work_max_side)
-    lr = skin_model.log_ratio_image(small)
+    lr: NDArray = skin_model.log_ratio_image(small)
     if opt.skin_blur_sigma > 0:
         lr = cv2.GaussianBlur(lr, (0, 0), opt.skin_blur_sigma)
     mask = (lr > opt.skin_threshold).astype(np.uint8)
@@ -415,11 +415,15 @@ def detect_skin(
 @functools.cache
 def _cascade(name: str = _CASCADE_FILE) -> cv2.CascadeClassifier:
     """Load the cascade classifier once per process (read-only after loading)."""
-    path = Path(cv2.data.haarcascades) / name
+    path = Path(cv2.data.haarcascades) / name  # type: ignore[attr-defined]
     clf = cv2.CascadeClassifier(str(path))
     if clf.empty():
         raise RuntimeError(f"could not load the Haar cascade {path}")
     return clf
+
+
+def _xywh(r: NDArray) -> tuple[float, float, float, float]:
+    return float(r[0]), float(r[1]), float(r[2]), float(r[3])
 
 
 def _cascade_to_landmark(x: float, y: float, w: float, h: float, score: float) -> Box:
@@ -457,7 +461,7 @@ def detect_cascade(
         outputRejectLevels=True,
     )
     boxes = [
-        _scale_box(_cascade_to_landmark(*(float(v) for v in r), float(wt)), s)
+        _scale_box(_cascade_to_landmark(*_xywh(r), float(wt)), s)
         for r, wt in zip(np.asarray(rects).reshape(-1, 4), np.asarray(weights).ravel(), strict=True)
         if wt >= opt.cascade_min_weight
     ]
@@ -469,7 +473,7 @@ def detect_cascade(
 
 def fit_skin_box_gain(
     skin_model: SkinModel,
-    images: list[NDArray[np.uint8]],
+    images: list[NDArray],
     truths: list[Box],
     options: DetectorOptions | None = None,
     min_iou: float = 0.2,
@@ -565,7 +569,7 @@ def load_skin_model(
 
 @dataclass
 class _MotionState:
-    grey: NDArray[np.uint8]  # (h, w) blurred grey of the last frame, working scale
+    grey: NDArray  # (h, w) uint8 blurred grey of the last frame, working scale
     last_moved_ms: NDArray[np.float64]  # (h, w) timestamp each pixel last changed; -inf never
     timestamp_ms: int
 

@@ -251,9 +251,9 @@ def fit_gmm(
         nk = resp.sum(axis=0)
         dead = nk < max(2.0, 1e-6 * n)
         if np.any(dead):
-            for k in np.flatnonzero(dead):
-                resp[:, k] = 0.0
-                resp[rng.integers(n, size=max(d + 1, 10)), k] = 1.0
+            for j in np.flatnonzero(dead):
+                resp[:, j] = 0.0
+                resp[rng.integers(n, size=max(d + 1, 10)), j] = 1.0
             nk = resp.sum(axis=0)
         w = nk / nk.sum()
         mu = (resp.T @ x) / nk[:, None]
@@ -460,7 +460,7 @@ class SkinModel:
             arrays[f"{name}_means"] = g.means
             arrays[f"{name}_covariances"] = g.covariances
         tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez_compressed(tmp, **arrays)
+        np.savez_compressed(tmp, **arrays)  # type: ignore[arg-type]
         tmp.replace(path)
 
     @classmethod
@@ -502,7 +502,7 @@ def _shrink(poly: NDArray[np.float64], factor: float) -> NDArray[np.float64]:
 
 
 def face_skin_pixels(
-    image_bgr: NDArray[np.uint8], points68: NDArray, rng: np.random.Generator, n_max: int = 200
+    image_bgr: NDArray, points68: NDArray, rng: np.random.Generator, n_max: int = 200
 ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
     """Skin pixels inside the cheek/nose polygons, and non-skin pixels away from the face.
 
@@ -545,7 +545,7 @@ def face_skin_pixels(
     return out[0], out[1]
 
 
-def _is_grey(image_bgr: NDArray[np.uint8], tol: float = 3.0) -> bool:
+def _is_grey(image_bgr: NDArray, tol: float = 3.0) -> bool:
     """Tell whether the image has (almost) no chroma: mean ``|Cb-128| + |Cr-128| < tol``."""
     ycc = cv2.cvtColor(image_bgr[::4, ::4], cv2.COLOR_BGR2YCrCb).astype(np.float32)
     return float(np.abs(ycc[..., 1:] - 128.0).sum(axis=-1).mean()) < tol
