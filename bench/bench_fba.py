@@ -64,6 +64,7 @@ def main():
     ap.add_argument("--frames", type=int, default=750)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--noise", type=float, default=0.01, help="synthetic AU jitter (std)")
+    ap.add_argument("--only-default", action="store_true", help="measure the default only")
     args = ap.parse_args()
 
     wfm = load_wfm(candide_path())
@@ -103,6 +104,8 @@ def main():
                 for sym in (False, True)]
     settings += [(d.fap_quant, p, d.p_range, True) for p in (1, 5, 25, 1000)]
     settings += [(d.fap_quant, d.intra_period, r, True) for r in (1, 2, 3, 6, None)]
+    if args.only_default:
+        settings = [(d.fap_quant, d.intra_period, d.p_range, True)]
     iod = fu.inter_ocular
     for q, period, p_range, sym in settings:
         opts = EncoderOptions(fap_quant=q, intra_period=period, p_range=p_range,

@@ -720,6 +720,7 @@ DEFAULT_MASK: frozenset[Fap] = frozenset(
 SYMMETRIC_MASK: frozenset[Fap] = DEFAULT_MASK - {right for _left, right in LR_PAIRS}
 
 _PSC_MODES = ("none", "intra", "all")
+_MIN_P_FOR_ADAPT = 25  # inter frames seen before the inter ranges adapt
 
 
 @dataclass(frozen=True)
@@ -757,6 +758,10 @@ class EncoderOptions:
         5-bit ``p_new_max``/``p_new_min`` of every coded FAP (inter differences up to
         ``p_range * 60 / fap_quant`` steps); None = the standard's default table. A frame
         whose difference does not fit is sent as an intra frame.
+    adaptive_p_range : bool
+        From the second table on, size each FAP's inter range to the largest difference
+        seen since the last table (plus 25 %): narrow alphabets adapt faster. The first
+        intra frame uses ``p_range``.
     gender : int
         ``fba_suggested_gender`` bit.
     """
@@ -770,6 +775,7 @@ class EncoderOptions:
     mask_types: tuple[int, ...] | None = None
     i_range: int | None = None
     p_range: int | None = 3
+    adaptive_p_range: bool = True
     gender: int = 0
 
     def __post_init__(self) -> None:
@@ -933,6 +939,8 @@ class FbaEncoder:
         self._since_intra = 0
         self._n_frames = 0
         self._n_bits = 0
+        self._max_dq = [0] * N_FAPS  # largest inter difference per FAP since the last table
+        self._n_p_seen = 0
         #: The decoder-side values of the last frame (None before the first frame).
         self.reconstruction: FbaFrame | None = None
 
@@ -956,6 +964,8 @@ class FbaEncoder:
         self._since_intra = 0
         self._n_frames = 0
         self._n_bits = 32
+        self._max_dq = [0] * N_FAPS
+        self._n_p_seen = 0
         self.reconstruction = None
         self._writer.write(FBA_OBJECT_START_CODE, 32)
         if self.options.plane_start_codes == "all":
@@ -1112,12 +1122,16 @@ class FbaEncoder:
                 return None
             ve_syms.append(dq)
         syms: list[tuple[int, int]] = []
+        fits = True
         for i in range(2, N_FAPS):
             if st.mask[i]:
                 dq = _quant(targets[i] - st.prev[i], _QP[i] * q)
-                if not st.p_min[i] <= dq <= st.p_max[i]:
-                    return None
+                self._max_dq[i] = max(self._max_dq[i], abs(dq))
+                fits = fits and st.p_min[i] <= dq <= st.p_max[i]
                 syms.append((i, dq))
+        self._n_p_seen += 1
+        if not fits:
+            return None
         fb = _FrameBits()
         self._header(fb, False, n_skip)
         it = iter(ve_syms)
@@ -1186,6 +1200,9 @@ class FbaEncoder:
                 hi, lo = _range_from_v(vmax, q), -_range_from_v(vmin, q)
                 qvals[i] = min(max(qv, lo), hi)
                 pv = opts.p_range if opts.p_range is not None else _DEFAULT_P_V[i - 2]
+                if opts.adaptive_p_range and self._n_p_seen >= _MIN_P_FOR_ADAPT:
+                    # the largest difference of the last period with a 25 % margin
+                    pv = max(1, _v_for(self._max_dq[i] + self._max_dq[i] // 4 + 1, q))
                 tables["imax"][i], tables["imin"][i] = vmax, vmin
                 tables["pmax"][i], tables["pmin"][i] = pv, pv
             for i in qvals:
@@ -1237,6 +1254,9 @@ class FbaEncoder:
             if _lookahead_safe(fb.bits, fb.seg_ends):
                 st.n_intra = saved.n_intra + 1
                 self._state = st
+                if self._n_p_seen >= _MIN_P_FOR_ADAPT:
+                    self._max_dq = [0] * N_FAPS
+                    self._n_p_seen = 0
                 return fb
         raise FbaError(
             "could not code an intra frame that the reference decoder reads back "

@@ -26,6 +26,7 @@ GOLDEN_OPTIONS = EncoderOptions(
     plane_start_codes="intra",
     interpolate=False,
     p_range=2,
+    adaptive_p_range=False,
 )
 GOLDEN_INPUT = [
     ({3: 100, 31: -20, 49: 3400}, Viseme(3, 7, 40, 1)),
@@ -95,6 +96,7 @@ def test_reencode_vector_byte_exact(vectors_dir, name):
         mask_types=first["mt"],
         i_range=31,  # these encoders sent 31 in every min/max table entry
         p_range=31,
+        adaptive_p_range=False,
         plane_start_codes="intra" if b"\x00\x00\x01\xbb" in data else "none",
         frame_rate=float(first["frame_rate"]),
     )

@@ -83,19 +83,20 @@ def _encode(options, inputs, force=()):
     intra_period=st.integers(1, 1000),
     psc=st.sampled_from(["none", "intra", "all"]),
     p_range=st.one_of(st.none(), st.integers(1, 31)),
+    adaptive=st.booleans(),
     i_range=st.one_of(st.none(), st.integers(0, 31)),
     step=st.sampled_from([0, 3, 40, 400]),
     seed=st.integers(0, 2**32 - 1),
 )
-def test_roundtrip_property(fap_quant, mask_and_types, intra_period, psc, p_range, i_range, step,
-                            seed):
+def test_roundtrip_property(fap_quant, mask_and_types, intra_period, psc, p_range, adaptive,
+                            i_range, step, seed):
     mask, types = mask_and_types
     options = EncoderOptions(
         fap_quant=fap_quant, mask=mask, mask_types=types, intra_period=intra_period,
-        plane_start_codes=psc, p_range=p_range, i_range=i_range,
+        plane_start_codes=psc, p_range=p_range, i_range=i_range, adaptive_p_range=adaptive,
     )
     rng = np.random.default_rng(seed)
-    inputs = _random_inputs(rng, 30, step, with_ve=True)
+    inputs = _random_inputs(rng, 60, step, with_ve=True)
     chunks, recs = _encode(options, inputs, force={17})
     decoded = decode(b"".join(chunks))
     assert decoded == recs
@@ -212,3 +213,16 @@ def test_options_validated(kwargs):
 def test_options_frozen():
     with pytest.raises(AttributeError):
         EncoderOptions().fap_quant = 3  # type: ignore[misc]
+
+
+def test_adaptive_inter_ranges_shrink_and_round_trip():
+    inputs = _random_inputs(np.random.default_rng(5), 120, 3, with_ve=False, jump_p=0)
+    sizes = {}
+    for adaptive in (False, True):
+        options = EncoderOptions(intra_period=30, fap_quant=4, p_range=6,
+                                 adaptive_p_range=adaptive)
+        chunks, recs = _encode(options, inputs)
+        assert decode(b"".join(chunks)) == recs
+        assert [r.index for r in recs if r.is_intra] == [0, 30, 60, 90]
+        sizes[adaptive] = len(b"".join(chunks))
+    assert sizes[True] < sizes[False]
