@@ -20,15 +20,15 @@ ENV PIP_NO_CACHE_DIR=1 \
 # Dependencies first, in their own layer: a change to the service's code reuses it.
 COPY wheels/ /wheels/
 # Install from the copied wheels only, then drop what a server never runs: the test suites
-# vendored in numpy/scipy/matplotlib and byte-code caches (compiled once at the end).
+# vendored in numpy/scipy/matplotlib; byte-code is compiled once, so start-up never writes it.
 RUN python3 -m venv /opt/venv \
     && /opt/venv/bin/pip install --no-compile -r /wheels/requirements.txt \
     && find /opt/venv -depth -type d \( -name tests -o -name __pycache__ \) \
-        -path '*/site-packages/*' -exec rm -rf {} +
-COPY app/ /app/
-RUN /opt/venv/bin/pip install --no-compile --no-deps /app/facetrack-*.whl \
-    && /opt/venv/bin/pip uninstall --yes pip setuptools \
+        -path '*/site-packages/*' -exec rm -rf {} + \
     && /opt/venv/bin/python3 -m compileall -q -j 0 /opt/venv/lib
+COPY app/ /app/
+RUN /opt/venv/bin/pip install --no-deps /app/facetrack-*.whl \
+    && /opt/venv/bin/pip uninstall --yes pip setuptools
 
 FROM python:3.11-slim
 LABEL org.opencontainers.image.title="facetrack" \
@@ -37,8 +37,8 @@ LABEL org.opencontainers.image.title="facetrack" \
 RUN groupadd --system --gid 10001 facetrack \
     && useradd --system --uid 10001 --gid facetrack --no-create-home --home-dir /nonexistent \
         --shell /usr/sbin/nologin facetrack \
-    && mkdir -p /models /data \
-    && chown facetrack:facetrack /models
+    && mkdir -p /models /data /out \
+    && chown facetrack:facetrack /models /out
 COPY --from=build /opt/venv /opt/venv
 # Configuration is environment only (FACETRACK_* is read by the service's settings).
 ENV PATH=/opt/venv/bin:$PATH \

@@ -69,7 +69,8 @@ stop_daemon() {
     fi
     local pid
     pid="$(cat "$STATE/started-by-us")"
-    if kill -0 "$pid" 2>/dev/null; then
+    # Only that pid, and only while it is still a dockerd (a stale file must not kill others).
+    if [[ "$(cat "/proc/$pid/comm" 2>/dev/null)" == dockerd ]]; then
         log "stopping dockerd (pid $pid)"
         kill -TERM "$pid"
         for _ in $(seq 1 60); do kill -0 "$pid" 2>/dev/null || break; sleep 0.5; done
@@ -79,7 +80,9 @@ stop_daemon() {
     # dockerd normally stops its containerd itself; make sure of it for the one it started.
     if [[ -f /var/run/docker/containerd/containerd.pid ]]; then
         pid="$(cat /var/run/docker/containerd/containerd.pid)"
-        if kill -0 "$pid" 2>/dev/null; then kill -TERM "$pid" || true; fi
+        if [[ "$(cat "/proc/$pid/comm" 2>/dev/null)" == containerd ]]; then
+            kill -TERM "$pid" || true
+        fi
     fi
 }
 
@@ -153,7 +156,7 @@ build_context() {
     whl="$(find "$CONTEXT/app" -name 'facetrack-*.whl' | head -1)"
     # wheels/: every runtime dependency as a binary wheel for this platform (Python 3.11), and
     # requirements.txt, the project's own dependency list, read back from the wheel.
-    python3 - "$whl" >"$CONTEXT/wheels/requirements.txt" <<'PY'
+    python3 - "$whl" >"$CONTEXT/requirements.new" <<'PY'
 import sys, zipfile
 from email.parser import Parser
 with zipfile.ZipFile(sys.argv[1]) as z:
@@ -163,9 +166,19 @@ for req in msg.get_all("Requires-Dist") or []:
     if "extra ==" not in req:
         print(req)
 PY
-    $PIP download --quiet --only-binary=:all: --dest "$CONTEXT/wheels" \
-        -r "$CONTEXT/wheels/requirements.txt" 2>&1 \
-        | { grep -v "is ignored: it is neither" || true; } >&2
+    # Download only when the dependency list changed since the last complete download.
+    if cmp -s "$CONTEXT/requirements.new" "$CONTEXT/wheels/requirements.txt" \
+        && [[ -f "$CONTEXT/.wheels-complete" ]]; then
+        log "dependencies unchanged: reusing the downloaded wheels"
+        rm -f "$CONTEXT/requirements.new"
+    else
+        rm -f "$CONTEXT/.wheels-complete"
+        mv "$CONTEXT/requirements.new" "$CONTEXT/wheels/requirements.txt"
+        $PIP download --quiet --only-binary=:all: --dest "$CONTEXT/wheels" \
+            -r "$CONTEXT/wheels/requirements.txt" 2>&1 \
+            | { grep -v "is ignored: it is neither" || true; } >&2
+        touch "$CONTEXT/.wheels-complete"
+    fi
     log "wheels: $(find "$CONTEXT/wheels" -name '*.whl' | wc -l) files," \
         "$(du -sh "$CONTEXT/wheels" | cut -f1); app: $(basename "$whl")"
 }
