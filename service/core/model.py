@@ -90,8 +90,10 @@ class ActiveModel:
         Fit-quality value above which a frame counts as badly fitted.
     info : dict
         Build summary (images used/rejected, timings, validation errors, data hash).
-    paper : object or None
-        The paper's active model (``aam.AamModel``) when built.
+    paper : dict of str to AamModel, or None
+        The paper's active model (``"grey"`` and ``"rgb"``) when built.
+    heads : dict of str to MarkupHead
+        Read-outs of the face as a landmark markup (``"ibug68"``, ``"imm58"``).
     """
 
     geom: FaceGeometry
@@ -107,6 +109,7 @@ class ActiveModel:
     error_threshold: float
     info: dict = field(default_factory=dict)
     paper: object | None = None
+    heads: dict = field(default_factory=dict)
 
     @property
     def lgeom(self) -> FaceGeometry:
@@ -138,6 +141,7 @@ class BuildOptions:
     spec: FrameSpec = FrameSpec()
     paper: bool = True
     person_filter: Callable[[str], bool] | None = None  # keep only these persons (CV folds)
+    fits: tuple | None = None  # precomputed (accepted, rejected) from fit_dataset
 
 
 def _landmark_vertices() -> NDArray[np.int64]:
@@ -155,6 +159,35 @@ def _box_to_pose(adaptations: list[Adaptation]) -> NDArray[np.float64]:
         rows_y.append(((ad.theta[4] - b.y) / b.width))
         rows_s.append(ad.theta[5] / b.width)
     return np.array([np.median(rows_x), np.median(rows_y), np.median(rows_s)])
+
+
+def _cached_fits(data: Path, wfm: Path, anns, n_workers: int, progress):
+    """``fit_dataset`` with an on-disk cache keyed by the markups and the fitting code."""
+    import pickle
+
+    from . import annotations as ann_mod
+    from . import fitting
+
+    h = hashlib.sha256()
+    for src in (fitting.__file__, ann_mod.__file__, wfm):
+        h.update(Path(src).read_bytes())
+    for a in anns:
+        h.update(str(a.image_path).encode())
+        h.update(np.round(a.points, 3).tobytes())
+    cache = settings.model_dir() / "cache" / f"fits-{h.hexdigest()[:16]}.pkl"
+    if cache.exists():
+        try:
+            with cache.open("rb") as f:
+                return pickle.load(f)
+        except (OSError, pickle.UnpicklingError, EOFError, AttributeError):
+            log.warning("ignoring unreadable fit cache %s", cache)
+    res = fit_dataset(data, wfm, n_workers=n_workers, progress=progress, anns=anns)
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    tmp = cache.with_suffix(".tmp")
+    with tmp.open("wb") as f:
+        pickle.dump(res, f)
+    tmp.replace(cache)
+    return res
 
 
 def _data_hash(adaptations: list[Adaptation]) -> str:
@@ -190,7 +223,8 @@ def build_model(
 
     from .annotations import iter_dataset
 
-    anns = list(iter_dataset(data))
+    anns = list(iter_dataset(data)) if options.fits is None else (
+        [ad.ann for ad in options.fits[0]] + [a for a, _ in options.fits[1]])
     if options.person_filter is not None:
         anns = [a for a in anns if options.person_filter(a.person)]
     if not anns:
@@ -200,8 +234,12 @@ def build_model(
         if k % 100 == 0 or k == n:
             say(f"fitting CANDIDE-3 to annotations: {k}/{n}")
 
-    accepted, rejected = fit_dataset(data, wfm, n_workers=options.n_workers,
-                                     progress=fit_progress, anns=anns)
+    if options.fits is not None:
+        keep = {id(a) for a in anns}
+        accepted = [ad for ad in options.fits[0] if id(ad.ann) in keep]
+        rejected = [(a, w) for a, w in options.fits[1] if id(a) in keep]
+    else:
+        accepted, rejected = _cached_fits(data, wfm, anns, options.n_workers, fit_progress)
     t_fit = time.perf_counter() - t0
     say(f"fits: {len(accepted)} accepted, {len(rejected)} rejected ({t_fit:.0f} s)")
     reasons: dict[str, int] = {}
@@ -233,6 +271,14 @@ def build_model(
         t2 = time.perf_counter()
         paper = train_aam(crops, geom, su_mean, rng, progress=say)
         t_paper = time.perf_counter() - t2
+    from .markup import train_markup_head
+
+    heads = {}
+    for mk in ("ibug68", "imm58"):
+        ads = [a for a in accepted if a.ann.markup.name == mk]
+        if ads:
+            heads[mk] = train_markup_head(mk, geom, [a.theta for a in ads],
+                                          [a.ann.points for a in ads])
     info = {
         "format": MODEL_FORMAT,
         "n_images": len(anns),
@@ -263,6 +309,7 @@ def build_model(
         error_threshold=threshold,
         info=info,
         paper=paper,
+        heads=heads,
     )
 
 
@@ -318,6 +365,9 @@ def save_model(model: ActiveModel, path: Path) -> None:
         "q_mu": model.quality.mu,
         "q_w": model.quality.weights,
     }
+    for name, head in model.heads.items():
+        arrays[f"head_{name}_anchors"] = head.anchors
+        arrays[f"head_{name}_offsets"] = head.offsets
     for k, st in enumerate(model.stages):
         arrays[f"stage{k}_mu"] = st.mu
         arrays[f"stage{k}_w"] = st.weights
@@ -331,6 +381,7 @@ def save_model(model: ActiveModel, path: Path) -> None:
         "error_threshold": model.error_threshold,
         "info": model.info,
         "paper": model.paper is not None,
+        "heads": sorted(model.heads),
     }
     if model.paper is not None:
         from .aam import aam_to_arrays
@@ -376,6 +427,10 @@ def load_model(path: Path) -> ActiveModel:
 
         paper = aam_from_arrays({k[6:]: v for k, v in a.items() if k.startswith("paper_")},
                                 header["paper_header"], geom)
+    from .markup import MarkupHead
+
+    heads = {n: MarkupHead(n, a[f"head_{n}_anchors"], a[f"head_{n}_offsets"])
+             for n in header.get("heads", [])}
     return ActiveModel(
         geom=geom,
         spec=FrameSpec(**header["spec"]),
@@ -390,6 +445,7 @@ def load_model(path: Path) -> ActiveModel:
         error_threshold=header["error_threshold"],
         info=header["info"],
         paper=paper,
+        heads=heads,
     )
 
 

@@ -153,27 +153,28 @@ def extract(
 
 
 class RidgeSolver:
-    """Ridge regressions ``y ~ (x - mu) @ w + b`` for many strengths from one Gram matrix.
+    """Ridge regressions ``y ~ (x - mu) @ w + b`` for several strengths from one Gram matrix.
 
-    ``lambda = alpha * mean(diag(gram))``; the Gram matrix is diagonalised once, so each
-    further ``alpha`` costs one matrix product.
+    ``lambda = alpha * mean(diag(gram))``; each strength costs one Cholesky solve.
     """
 
     def __init__(self, x: NDArray[np.float32], y: NDArray[np.float64]) -> None:
         self.mu = x.mean(0)
         xc = x - self.mu
-        gram = (xc.T @ xc).astype(np.float64)
-        self.scale = float(np.trace(gram)) / gram.shape[0]
-        self.evals, self.evecs = np.linalg.eigh(gram)
+        self.gram = (xc.T @ xc).astype(np.float64)
+        self.scale = float(np.trace(self.gram)) / self.gram.shape[0]
         self.b = y.mean(0)
-        rhs = (xc.T @ (y - self.b).astype(np.float32)).astype(np.float64)
-        self.proj = self.evecs.T @ rhs
+        self.rhs = (xc.T @ (y - self.b).astype(np.float32)).astype(np.float64)
 
     def solve(self, alpha: float) -> tuple[NDArray[np.float32], NDArray[np.float32],
                                            NDArray[np.float32]]:
         """``(mu, w, b)`` for one strength."""
-        lam = alpha * self.scale
-        w = self.evecs @ (self.proj / (self.evals + lam)[:, None])
+        from scipy.linalg import cho_factor, cho_solve
+
+        a = self.gram.copy()
+        a[np.diag_indices_from(a)] += alpha * self.scale
+        w = cho_solve(cho_factor(a, overwrite_a=True, check_finite=False), self.rhs,
+                      check_finite=False)
         return self.mu.astype(np.float32), w.astype(np.float32), self.b.astype(np.float32)
 
 

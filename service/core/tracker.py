@@ -367,7 +367,10 @@ class Tracker:
         from .face import project_points
 
         pts = project_points(verts, th[:N_POSE])
+        head = self.model.heads.get("ibug68")
+        lms = head.points(g, th) if head is not None else np.zeros((0, 2))
         return TrackResult(status=status, timestamp_ms=ts, pose=Pose.from_array(th[:N_POSE]),
                            action_units=th[AU].copy(), shape_units=th[SU].copy(), points=pts,
-                           vertices=verts, error=float(err), n_iters=int(n_iters),
+                           vertices=verts, landmarks=lms, error=float(err),
+                           n_iters=int(n_iters),
                            converged=bool(err <= self.model.error_threshold), ms=ms)

@@ -100,6 +100,8 @@ class TrackResult:
         All CANDIDE-3 vertices projected to image pixels ``(x, y)``.
     vertices : ndarray of shape (113, 3), float64
         Animated model-frame vertices ``s_bar + S sigma + A alpha`` (before pose).
+    landmarks : ndarray of shape (68, 2), float64
+        The face read out as the iBUG-68 markup (image pixels), when the model has that head.
     error : float
         Fit error (mode dependent; larger is worse).
     n_iters : int
@@ -116,6 +118,7 @@ class TrackResult:
     shape_units: NDArray[np.float64] = field(default_factory=lambda: np.zeros(14))
     points: NDArray[np.float64] = field(default_factory=lambda: _empty(0, 2))
     vertices: NDArray[np.float64] = field(default_factory=lambda: _empty(0, 3))
+    landmarks: NDArray[np.float64] = field(default_factory=lambda: _empty(0, 2))
     error: float = float("nan")
     n_iters: int = 0
     converged: bool = False
@@ -142,4 +145,6 @@ class TrackResult:
         }
         if with_points:
             d["points"] = np.round(self.points, 2).tolist()
+            if self.landmarks.shape[0]:
+                d["landmarks68"] = np.round(self.landmarks, 2).tolist()
         return d

@@ -1,0 +1,105 @@
+"""Synthetic video from an annotated still: known landmarks and parameters on every frame.
+
+The still moves along a smooth random similarity trajectory (rotation, translation, scale)
+inside a video-phone-sized canvas, with a slow lighting drift (gain, bias) and sensor noise.
+Used for person-independent evaluation (``bench/eval_tracker.py``) and tests.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["SynthFrame", "similarity_theta", "synthetic_sequence"]
+
+
+@dataclass(frozen=True)
+class SynthFrame:
+    """One frame: image, transformed markup points and CANDIDE parameters."""
+
+    image: NDArray[np.uint8]
+    points: NDArray[np.float64]
+    theta: NDArray[np.float64]
+    timestamp_ms: int
+
+
+def similarity_theta(theta: NDArray[np.float64], affine: NDArray[np.float64]) -> NDArray:
+    """CANDIDE parameters after the image similarity ``affine`` (2, 3)."""
+    th = theta.copy()
+    k = float(np.sqrt(abs(np.linalg.det(affine[:, :2]))))
+    ang = float(np.arctan2(affine[1, 0], affine[0, 0]))
+    th[3:5] = affine[:, :2] @ theta[3:5] + affine[:, 2]
+    th[5] = theta[5] * k
+    th[2] = theta[2] - ang
+    return th
+
+
+def _smooth(rng: np.random.Generator, n: int, amp: float, n_waves: int = 3) -> NDArray:
+    t = np.arange(n)
+    out = np.zeros(n)
+    for _ in range(n_waves):
+        period = rng.uniform(40, 160)
+        out += rng.uniform(0.3, 1.0) * np.sin(2 * np.pi * t / period + rng.uniform(0, 6.3))
+    return amp * out / n_waves
+
+
+def synthetic_sequence(
+    image: NDArray[np.uint8],
+    points: NDArray[np.float64],
+    theta: NDArray[np.float64],
+    rng: np.random.Generator,
+    *,
+    n_frames: int = 150,
+    size: tuple[int, int] = (640, 480),
+    iod_px: float = 55.0,
+    max_rot_deg: float = 15.0,
+    max_shift: float = 0.15,
+    max_scale: float = 0.2,
+    noise_sd: float = 3.0,
+    fps: float = 25.0,
+) -> Iterator[SynthFrame]:
+    """Yield ``n_frames`` frames of the still moving smoothly in a ``size`` canvas.
+
+    Parameters
+    ----------
+    image : ndarray of shape (H, W, 3), uint8
+    points : ndarray of shape (P, 2), float64
+        The still's markup (0-based pixels).
+    theta : ndarray of shape (27,), float64
+        The still's CANDIDE fit.
+    rng : numpy.random.Generator
+    iod_px : float
+        Mean inter-ocular distance of the face in the video.
+    """
+    w, h = size
+    scale0 = iod_px / (0.94 * theta[5])
+    rot = _smooth(rng, n_frames, np.radians(max_rot_deg))
+    dx = _smooth(rng, n_frames, max_shift * w)
+    dy = _smooth(rng, n_frames, max_shift * h)
+    sc = np.exp(_smooth(rng, n_frames, max_scale))
+    gain = 1.0 + _smooth(rng, n_frames, 0.25)
+    bias = _smooth(rng, n_frames, 20.0)
+    # downscale the still once (area filter), then warp each frame from it
+    k0 = min(1.0, scale0 * 1.3)
+    base = cv2.resize(image, None, fx=k0, fy=k0, interpolation=cv2.INTER_AREA) if k0 < 1 else image
+    for i in range(n_frames):
+        k = scale0 * sc[i] / k0
+        c, s = np.cos(rot[i]) * k, np.sin(rot[i]) * k
+        lin = np.array([[c, -s], [s, c]])
+        centre = theta[3:5] * k0
+        t = np.array([w / 2 + dx[i], h / 2 + dy[i]]) - lin @ centre
+        a_base = np.hstack([lin, t[:, None]])
+        frame = cv2.warpAffine(base, a_base, (w, h), flags=cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REPLICATE)
+        f = frame.astype(np.float32) * gain[i] + bias[i]
+        f += rng.normal(0, noise_sd, f.shape).astype(np.float32)
+        frame = np.clip(f, 0, 255).astype(np.uint8)
+        # full-resolution still -> frame
+        a_full = a_base.copy()
+        a_full[:, :2] = lin * k0
+        pts = points @ a_full[:, :2].T + a_full[:, 2]
+        yield SynthFrame(frame, pts, similarity_theta(theta, a_full), round(i * 1000 / fps))

@@ -1,0 +1,135 @@
+"""The trained model on real faces: search recovery, tracker API, CLI end to end."""
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from service.core.aam import search as aam_search
+from service.core.annotations import iter_dataset, markup_targets
+from service.core.face import SU
+from service.core.fitting import fit_landmarks
+from service.core.sdm import perturb_start, run_cascade, to_grey
+from service.core.synth import synthetic_sequence
+from service.core.tracker import Calibration, Tracker, TrackerOptions
+from service.core.types import TrackStatus
+
+
+@pytest.fixture(scope="module")
+def rendered(data_dir, geom):
+    """A face rendered at known parameters: an IMM still moved into a 640x480 frame."""
+    ann = next(a for a in iter_dataset(data_dir) if a.image_path.name == "40-1m.jpg")
+    t, v, w = markup_targets(ann)
+    fit = fit_landmarks(geom, t, v, w, ann.iod)
+    img = cv2.imread(str(ann.image_path))
+    fr = next(iter(synthetic_sequence(img, ann.points, fit.theta, np.random.default_rng(5),
+                                      n_frames=1, iod_px=70.0)))
+    return fr
+
+
+def _err(geom, a, b):
+    pa, pb = geom.project(a), geom.project(b)
+    return float(np.linalg.norm(pa - pb, axis=1).mean() / (0.94 * b[5]))
+
+
+def test_descent_recovers_known_perturbations(model, rendered, geom):
+    rng = np.random.default_rng(0)
+    grey = to_grey(rendered.image)
+    errs0, errs = [], []
+    for _ in range(10):
+        th0 = perturb_start(rendered.theta, model.su_mean, rng, track=True, calibrated=False)
+        th, _ = run_cascade(grey, model.lgeom, model.spec, model.stages, th0)
+        errs0.append(_err(geom, th0, rendered.theta))
+        errs.append(_err(geom, th, rendered.theta))
+    assert np.mean(errs0) > 0.08
+    assert np.mean(errs) < 0.05, errs
+
+
+def test_paper_search_reduces_a_known_pose_perturbation(model, rendered, geom):
+    aam = model.paper["rgb"]
+    th_true = rendered.theta.copy()
+    th_true[SU] = aam.su
+    res0, res1 = [], []
+    for dx in (-0.06, 0.06):
+        th0 = th_true.copy()
+        th0[3] += dx * th_true[5]
+        r = aam_search(aam, rendered.image, geom, th0)
+        res0.append(abs(th0[3] - th_true[3]))
+        res1.append(abs(r.theta[3] - th_true[3]))
+        assert r.n_iters >= 1
+    assert np.mean(res1) < 0.5 * np.mean(res0)
+
+
+def test_tracker_rejects_timestamp_going_backwards(model, rendered):
+    tr = Tracker(model)
+    tr.track(rendered.image, 100)
+    with pytest.raises(ValueError, match="increase"):
+        tr.track(rendered.image, 100)
+    with pytest.raises(ValueError, match="increase"):
+        tr.track(rendered.image, 50)
+
+
+def test_tracker_rejects_bad_images(model):
+    tr = Tracker(model)
+    with pytest.raises(ValueError, match="uint8"):
+        tr.track(np.zeros((100, 100), np.float32), 0)
+    with pytest.raises(ValueError, match="shape"):
+        tr.track(np.zeros((100, 100, 4), np.uint8), 1)
+
+
+def test_tracker_tracks_a_synthetic_sequence(model, data_dir, geom):
+    ann = next(a for a in iter_dataset(data_dir) if a.image_path.name == "39-1m.jpg")
+    t, v, w = markup_targets(ann)
+    fit = fit_landmarks(geom, t, v, w, ann.iod)
+    img = cv2.imread(str(ann.image_path))
+    tr = Tracker(model)
+    errs = []
+    for fr in synthetic_sequence(img, ann.points, fit.theta, np.random.default_rng(1),
+                                 n_frames=40):
+        r = tr.track(fr.image, fr.timestamp_ms)
+        assert r.status is TrackStatus.TRACKING
+        tt = ann.markup.mix @ fr.points
+        iod = np.linalg.norm(fr.points[21] - fr.points[13])
+        errs.append(np.linalg.norm(r.points[v] - tt, axis=1).mean() / iod)
+    assert np.mean(errs) < 0.08
+
+
+def test_models_are_shared_read_only(model):
+    assert not model.stages[0].weights.flags.writeable
+    assert not model.geom.mean.flags.writeable
+    a, b = Tracker(model), Tracker(model)
+    assert a.model is b.model
+
+
+def test_calibration_round_trip(model):
+    cal = Calibration(tuple(float(v) for v in model.su_mean + 0.1), 30, "x")
+    again = Calibration.from_json(json.loads(json.dumps(cal.to_json())))
+    assert again == cal
+    tr = Tracker(model, calibration_in=cal.to_json())
+    np.testing.assert_allclose(tr.shape_units, model.su_mean + 0.1)
+    with pytest.raises(ValueError, match="14"):
+        Calibration.from_json({"shape_units": [0.0] * 3})
+
+
+def test_track_cli_end_to_end(tmp_path, short_clip, model):
+    out = tmp_path / "t.jsonl"
+    plot = tmp_path / "p.png"
+    overlay = tmp_path / "o.mp4"
+    cmd = [sys.executable, "-m", "service.cli", "track", str(short_clip), "--out", str(out),
+           "--max-frames", "40", "--plot", str(plot), "--overlay", str(overlay)]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    lines = [json.loads(x) for x in out.read_text().splitlines()]
+    assert len(lines) == 40
+    first = lines[-1]
+    for key in ("frame", "status", "pose", "action_units", "error", "n_iters", "ms", "points"):
+        assert key in first
+    assert set(first["pose"]) == {"rx", "ry", "rz", "tx", "ty", "scale"}
+    assert "jaw_drop" in first["action_units"]
+    assert len(first["points"]) == 113
+    assert sum(x["status"] == "tracking" for x in lines) >= 30
+    assert plot.stat().st_size > 10_000
+    assert overlay.stat().st_size > 10_000
