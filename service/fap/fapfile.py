@@ -220,7 +220,7 @@ def frame_from_json(obj: Mapping[str, object], index: int) -> FapFrame:
 def read_jsonl(path: str | Path) -> list[FapFrame]:
     """Read JSON-lines FAP frames."""
     path = Path(path)
-    frames = []
+    frames: list[FapFrame] = []
     with path.open(encoding="utf-8") as fh:
         for no, line in enumerate(fh, start=1):
             if not line.strip():

@@ -272,5 +272,5 @@ def faps_from_track_record(
         neutral = neutral + wireframe.shape_basis() @ np.asarray(sigma, dtype=np.float64)
     animated = neutral + wireframe.animation_basis() @ alpha
     fu = fapu if fapu is not None else fapu_from_neutral(neutral, fm)
-    angles = [float(pose.get(k, 0.0)) for k in ("rx", "ry", "rz")]  # type: ignore[arg-type]
-    return faps_from_model(neutral, animated, *angles, fu, faps=faps, feature_map=fm)
+    rx, ry, rz = (float(pose.get(k, 0.0)) for k in ("rx", "ry", "rz"))  # type: ignore[arg-type]
+    return faps_from_model(neutral, animated, rx, ry, rz, fu, faps=faps, feature_map=fm)

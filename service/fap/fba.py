@@ -42,6 +42,7 @@ __all__ = [
     "FbaDecoder",
     "FbaEncoder",
     "FbaError",
+    "FapValues",
     "FbaFrame",
     "Viseme",
     "decode",
@@ -720,6 +721,9 @@ DEFAULT_MASK: frozenset[Fap] = frozenset(
 SYMMETRIC_MASK: frozenset[Fap] = DEFAULT_MASK - {right for _left, right in LR_PAIRS}
 
 _PSC_MODES = ("none", "intra", "all")
+
+#: FAP values keyed by ``Fap`` or by FAP number.
+FapValues = Mapping[Fap, int] | Mapping[int, int]
 _MIN_P_FOR_ADAPT = 25  # inter frames seen before the inter ranges adapt
 
 
@@ -994,7 +998,7 @@ class FbaEncoder:
 
     def encode_frame(
         self,
-        faps: Mapping[Fap | int, int],
+        faps: FapValues,
         *,
         force_intra: bool = False,
         viseme: Viseme | None = None,
@@ -1271,6 +1275,8 @@ class FbaEncoder:
 
 
 def _check_ve(value: Viseme | Expression, first: int) -> None:
+    vals: tuple[int, ...]
+    bits: tuple[int, ...]
     if isinstance(value, Viseme):
         vals = (value.select1, value.select2, value.blend)
         bits = (value.defbit,)

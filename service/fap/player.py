@@ -10,7 +10,7 @@ pitch/yaw/roll (48-50) become the model rotation.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import cv2
@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 from ..core.candide import Wireframe, rotation_matrix
 from .faps import FAP_INFO, Fap
 from .fapu import FapUnits, FeatureMap, fapu_from_neutral, load_feature_map
+from .fba import FapValues
 
 __all__ = ["FapPlayer", "feature_error", "render_mesh", "side_by_side", "write_frames"]
 
@@ -79,7 +80,7 @@ class FapPlayer:
         """FAPs the model can play (its FAP units and head rotation)."""
         return (*self._units, Fap.HEAD_PITCH, Fap.HEAD_YAW, Fap.HEAD_ROLL)
 
-    def animate(self, faps: Mapping[Fap | int, int]) -> NDArray[np.float64]:
+    def animate(self, faps: FapValues) -> NDArray[np.float64]:
         """Animated vertices ``(N, 3)`` in the model frame (before head rotation).
 
         FAPs the model does not implement (tongue, ears, visemes...) are ignored.
@@ -91,14 +92,14 @@ class FapPlayer:
                 out += value * unit
         return out
 
-    def rotation(self, faps: Mapping[Fap | int, int]) -> tuple[float, float, float]:
+    def rotation(self, faps: FapValues) -> tuple[float, float, float]:
         """Head rotation ``(rx, ry, rz)`` in radians from FAPs 48-50 (0 when absent)."""
         get = {int(k): v for k, v in faps.items()}.get
         au = self.fapu.au
         return (get(48, 0) * au, get(49, 0) * au, get(50, 0) * au)
 
     def render(
-        self, faps: Mapping[Fap | int, int], size: tuple[int, int] = (480, 480),
+        self, faps: FapValues, size: tuple[int, int] = (480, 480),
         *, background: NDArray[np.uint8] | None = None,
     ) -> NDArray[np.uint8]:
         """Render the animated, rotated mesh as a BGR image ``(H, W, 3)`` uint8."""
@@ -141,10 +142,11 @@ def render_mesh(
     -------
     image : ndarray of shape (H, W, 3), uint8
     """
+    img: NDArray[np.uint8]
     if background is not None:
         img = np.array(background, dtype=np.uint8, copy=True)
         if img.ndim == 2:
-            img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+            img = np.asarray(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR), dtype=np.uint8)
     else:
         img = np.full((size[1], size[0], 3), 24, dtype=np.uint8)
     h, w = img.shape[:2]
@@ -160,13 +162,14 @@ def render_mesh(
 def side_by_side(left: NDArray[np.uint8], right: NDArray[np.uint8]) -> NDArray[np.uint8]:
     """Two BGR images next to each other, the right one resized to the left one's height."""
     if left.ndim == 2:
-        left = cv2.cvtColor(left, cv2.COLOR_GRAY2BGR)
+        left = np.asarray(cv2.cvtColor(left, cv2.COLOR_GRAY2BGR), dtype=np.uint8)
     if right.ndim == 2:
-        right = cv2.cvtColor(right, cv2.COLOR_GRAY2BGR)
+        right = np.asarray(cv2.cvtColor(right, cv2.COLOR_GRAY2BGR), dtype=np.uint8)
     h = left.shape[0]
     if right.shape[0] != h:
         w = max(1, round(right.shape[1] * h / right.shape[0]))
-        right = cv2.resize(right, (w, h), interpolation=cv2.INTER_AREA)
+        right = np.asarray(cv2.resize(right, (w, h), interpolation=cv2.INTER_AREA),
+                           dtype=np.uint8)
     return np.hstack([left, right])
 
 
@@ -187,8 +190,8 @@ def write_frames(
         try:
             for img in images:
                 if writer is None:
-                    fourcc = cv2.VideoWriter_fourcc(*("mp4v" if out.suffix.lower() == ".mp4"
-                                                      else "MJPG"))
+                    code = "mp4v" if out.suffix.lower() == ".mp4" else "MJPG"
+                    fourcc = cv2.VideoWriter_fourcc(*code)  # type: ignore[attr-defined]
                     writer = cv2.VideoWriter(str(out), fourcc, fps, (img.shape[1], img.shape[0]))
                     if not writer.isOpened():
                         raise OSError(f"cannot open video writer for {out}")
