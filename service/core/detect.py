@@ -46,6 +46,7 @@ __all__ = [
     "blob_box",
     "box_iou",
     "detect_cascade",
+    "detect_cascade_near",
     "detect_skin",
     "fit_skin_box_gain",
     "landmark_box",
@@ -103,6 +104,15 @@ class DetectorOptions:
         moved recently.
     confirm_iou : float
         A skin blob and a cascade box with at least this IoU confirm each other.
+    full_cascade_every_ms : int
+        :class:`FaceFinder` runs the cascade on the whole frame at most this often (and on
+        the first frame); in between only around the largest skin blob and the moving-skin
+        blob (:func:`detect_cascade_near`), 4-5x cheaper. 0 = whole frame every time.
+    roi_scale : float
+        Side of a cascade region around a blob, in units of ``max(width, 0.75 height)`` of
+        the blob's box.
+    roi_side : int
+        Pixels a cascade region is resampled to.
     """
 
     work_max_side: int = 160
@@ -114,11 +124,14 @@ class DetectorOptions:
     cascade_scale_factor: float = 1.1
     cascade_min_neighbors: int = 4
     cascade_min_size: int = 24
-    cascade_min_weight: float = 0.5
+    cascade_min_weight: float = 1.0
     motion_threshold: float = 10.0
     motion_memory_ms: int = 1000
     min_motion_frac: float = 0.05
     confirm_iou: float = 0.3
+    full_cascade_every_ms: int = 500
+    roi_scale: float = 2.0
+    roi_side: int = 96
 
     def __post_init__(self) -> None:
         if self.work_max_side < 32:
@@ -135,6 +148,8 @@ class DetectorOptions:
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {v}")
+        if self.full_cascade_every_ms < 0 or self.roi_scale < 1.0 or self.roi_side < 48:
+            raise ValueError("full_cascade_every_ms must be >= 0, roi_scale >= 1, roi_side >= 48")
         if self.max_skin_blobs < 1 or self.cascade_min_neighbors < 0:
             raise ValueError("max_skin_blobs must be >= 1 and cascade_min_neighbors >= 0")
 
@@ -452,20 +467,72 @@ def detect_cascade(
     image = _check_bgr(image_bgr, allow_grey=True)
     grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
     small, s = _downscale(grey, opt.cascade_max_side)
-    small = cv2.equalizeHist(small)
+    return sorted(_run_cascade(small, s, 0.0, 0.0, opt), key=lambda b: -b.score)
+
+
+def _run_cascade(grey: NDArray, s: float, x0: float, y0: float,
+                 opt: DetectorOptions) -> list[Box]:
+    """Cascade on a grey image that is frame region ``(x0, y0, ...)`` scaled by ``s``."""
     rects, _, weights = _cascade().detectMultiScale3(
-        small,
+        cv2.equalizeHist(grey),
         scaleFactor=opt.cascade_scale_factor,
         minNeighbors=opt.cascade_min_neighbors,
         minSize=(opt.cascade_min_size, opt.cascade_min_size),
         outputRejectLevels=True,
     )
-    boxes = [
-        _scale_box(_cascade_to_landmark(*_xywh(r), float(wt)), s)
-        for r, wt in zip(np.asarray(rects).reshape(-1, 4), np.asarray(weights).ravel(), strict=True)
-        if wt >= opt.cascade_min_weight
-    ]
-    return sorted(boxes, key=lambda b: -b.score)
+    out = []
+    for r, wt in zip(np.asarray(rects).reshape(-1, 4), np.asarray(weights).ravel(), strict=True):
+        if wt >= opt.cascade_min_weight:
+            b = _scale_box(_cascade_to_landmark(*_xywh(r), float(wt)), s)
+            out.append(Box(b.x + x0, b.y + y0, b.width, b.height, 0.0, b.score, "cascade"))
+    return out
+
+
+def detect_cascade_near(
+    image_bgr: NDArray[np.uint8], boxes: list[Box], options: DetectorOptions | None = None
+) -> list[Box]:
+    """Run the cascade only in square regions around given boxes (e.g. skin blobs).
+
+    Each region is ``roi_scale`` times ``max(width, 0.75 height)`` of the box, centred on it
+    (a skin blob's height often includes the neck), resampled so
+    its side is ``roi_side`` pixels: faces from about ``24 / roi_side`` of the region up to
+    the whole region are found, at a fraction of a full-frame pass.
+
+    Parameters
+    ----------
+    image_bgr : ndarray of shape (H, W, 3) or (H, W), uint8
+    boxes : list of Box
+        Frame pixels.
+    options : DetectorOptions, optional
+
+    Returns
+    -------
+    list of Box
+        Best first, duplicates across regions (IoU >= 0.5) merged to the higher score.
+    """
+    opt = _DEFAULT_OPTIONS if options is None else options
+    image = _check_bgr(image_bgr, allow_grey=True)
+    h, w = image.shape[:2]
+    found: list[Box] = []
+    for b in boxes:
+        # A skin blob's height often includes the neck: trust it up to 4/3 of the width.
+        side = opt.roi_scale * max(b.width, 0.75 * b.height)
+        x0, y0 = int(max(0, b.x - side / 2)), int(max(0, b.y - side / 2))
+        x1, y1 = int(min(w, b.x + side / 2 + 1)), int(min(h, b.y + side / 2 + 1))
+        if x1 - x0 < 24 or y1 - y0 < 24:
+            continue
+        crop = image[y0:y1, x0:x1]
+        grey = crop if crop.ndim == 2 else cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY)
+        s = opt.roi_side / max(x1 - x0, y1 - y0)
+        size = (max(24, round((x1 - x0) * s)), max(24, round((y1 - y0) * s)))
+        interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
+        small = cv2.resize(grey, size, interpolation=interp)
+        found += _run_cascade(small, size[0] / (x1 - x0), float(x0), float(y0), opt)
+    out: list[Box] = []
+    for c in sorted(found, key=lambda b: -b.score):
+        if all(box_iou(c, o) < 0.5 for o in out):
+            out.append(c)
+    return out
 
 
 # -- building the skin detector ----------------------------------------------------------------
@@ -572,6 +639,7 @@ class _MotionState:
     grey: NDArray  # (h, w) uint8 blurred grey of the last frame, working scale
     last_moved_ms: NDArray[np.float64]  # (h, w) timestamp each pixel last changed; -inf never
     timestamp_ms: int
+    last_full_cascade_ms: int | None = None
 
 
 @dataclass
@@ -619,7 +687,10 @@ class FaceFinder:
         (``"skin"``) only if at least ``min_motion_frac`` of the pixels in its box changed within
         ``motion_memory_ms``; the largest blob of moving skin pixels is a ``"motion"``
         candidate unless it duplicates one already listed (IoU >= 0.5). Order: combined,
-        cascade, skin, motion; by score within a source.
+        cascade, skin, motion; by score within a source. The cascade scans the whole frame
+        on the first call and then every ``full_cascade_every_ms``; in between it runs only
+        around the largest skin blob and the moving-skin blob (a face the colour misses is
+        found at the next full pass).
 
         Parameters
         ----------
@@ -656,7 +727,24 @@ class FaceFinder:
         min_area = opt.min_blob_frac * mask.size
         gain = self.skin_model.box_gain
         blobs = _blobs_of(mask, opt.max_skin_blobs, min_area, gain, "skin")
-        cascade = detect_cascade(image, opt)
+        motion_blob: Box | None = None
+        if not first:
+            moving_skin = (mask.astype(bool) & moving).astype(np.uint8)
+            mb = _blobs_of(moving_skin, 1, min_area, gain, "motion")
+            motion_blob = _scale_box(mb[0], s) if mb else None
+        st = self._state
+        assert st is not None
+        if (st.last_full_cascade_ms is None or opt.full_cascade_every_ms == 0
+                or timestamp_ms - st.last_full_cascade_ms >= opt.full_cascade_every_ms):
+            cascade = detect_cascade(image, opt)
+            st.last_full_cascade_ms = timestamp_ms
+        else:
+            # Regions around the largest skin blob and the moving-skin blob (one if they
+            # overlap); the other blobs wait for the next full pass.
+            near = [_scale_box(b, s) for b in blobs[:1]]
+            if motion_blob is not None and all(box_iou(motion_blob, o) < 0.5 for o in near):
+                near.append(motion_blob)
+            cascade = detect_cascade_near(image, near, opt)
 
         combined: list[Box] = []
         skin: list[Box] = []
@@ -683,13 +771,8 @@ class FaceFinder:
             return sorted(boxes, key=lambda b: -b.score)
 
         out = by_score(combined) + lone + by_score(skin)
-        if not first:
-            moving_skin = (mask.astype(bool) & moving).astype(np.uint8)
-            mb = _blobs_of(moving_skin, 1, min_area, gain, "motion")
-            if mb:
-                m = _scale_box(mb[0], s)
-                if all(box_iou(m, o) < 0.5 for o in out):
-                    out.append(m)
+        if motion_blob is not None and all(box_iou(motion_blob, o) < 0.5 for o in out):
+            out.append(motion_blob)
         return out
 
 
