@@ -11,11 +11,14 @@ Three sources of face candidates, all returning :class:`~service.core.types.Box`
 - **Motion**: :class:`FaceFinder`, one per session, keeps the previous frame and a per-pixel
   time of last change. A skin blob becomes a candidate only if it moved recently or a cascade
   box confirms it, so a static skin-coloured background (a wooden door, a beige wall) is never
-  offered to the tracker on colour alone.
+  offered to the tracker on colour alone. The cascade scans the whole frame every 500 ms
+  and, in between, only a region around the largest skin blob and the moving-skin blob
+  (:func:`detect_cascade_near`).
 
 The stateless functions take one image; :meth:`FaceFinder.candidates` is the temporal mode and
 rejects timestamps that go backwards. All images are BGR ``uint8`` arrays of shape
-``(H, W, 3)``; a wrong dtype or shape raises :class:`ValueError`.
+``(H, W, 3)`` (the cascade also takes ``(H, W)`` grey); a wrong dtype or shape raises
+:class:`ValueError`.
 
 Ground truth for evaluation is :func:`landmark_box`: the axis-aligned box of all annotated
 points (iBUG-68: jaw 0-16, brows, nose, eyes, mouth; IMM-58: jaw 0-12, brows, eyes, nose,
@@ -44,6 +47,7 @@ __all__ = [
     "FaceFinder",
     "SkinModel",
     "blob_box",
+    "blob_ellipse",
     "box_iou",
     "detect_cascade",
     "detect_cascade_near",
@@ -681,8 +685,9 @@ class FaceFinder:
     def candidates(self, image_bgr: NDArray[np.uint8], timestamp_ms: int) -> list[Box]:
         """Face candidates of one frame, best first.
 
-        A skin blob confirmed by a cascade box (IoU >= ``confirm_iou``) gives one
-        ``"combined"`` candidate (the cascade's box with the blob's in-plane angle). Cascade
+        A skin blob confirmed by a cascade box (IoU >= ``confirm_iou``; the highest-weight
+        such box) gives one ``"combined"`` candidate (the cascade's box with the blob's
+        in-plane angle). Cascade
         boxes without a blob are ``"cascade"`` candidates. An unconfirmed skin blob is kept
         (``"skin"``) only if at least ``min_motion_frac`` of the pixels in its box changed within
         ``motion_memory_ms``; the largest blob of moving skin pixels is a ``"motion"``
@@ -751,12 +756,15 @@ class FaceFinder:
         used = [False] * len(cascade)
         for b in blobs:
             full = _scale_box(b, s)
-            ious = [box_iou(full, c) for c in cascade]
-            j = int(np.argmax(ious)) if ious else -1
-            if j >= 0 and ious[j] >= opt.confirm_iou:
-                c = cascade[j]
-                if not used[j]:
+            # Of the cascade boxes that overlap the blob enough, the most face-like one (by
+            # level weight) confirms it; the overlap only has to pass the threshold.
+            hits = [j for j, c in enumerate(cascade) if box_iou(full, c) >= opt.confirm_iou]
+            if hits:
+                free = [j for j in hits if not used[j]]
+                if free:
+                    j = max(free, key=lambda k: cascade[k].score)
                     used[j] = True
+                    c = cascade[j]
                     combined.append(
                         Box(c.x, c.y, c.width, c.height, full.angle, c.score, "combined")
                     )
