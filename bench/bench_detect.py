@@ -2,7 +2,7 @@
 
 Run from the repository root::
 
-    .venv/bin/python bench/bench_detect.py            # default subsample, ~3-4 min on 2 cores
+    .venv/bin/python bench/bench_detect.py            # 60 images per folder: 2-5 min on 2 cores
     .venv/bin/python bench/bench_detect.py --limit 0  # every image
     .venv/bin/python bench/bench_detect.py --spaces cbcr,rg,ycbcr   # compare colour spaces
     .venv/bin/python bench/bench_detect.py --calibrate             # Haar box -> landmark box
