@@ -294,7 +294,9 @@ def build_model(
         "built": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     if paper is not None:
-        info["paper_variance_explained"] = paper.info.get("variance_explained")
+        info["paper_variance_explained"] = {
+            c: m.info.get("variance_explained") for c, m in paper.items()
+        }
     return ActiveModel(
         geom=geom,
         spec=options.spec,

@@ -276,7 +276,16 @@ def train_cascade(
         )
         if progress:
             progress(f"stage {k + 1}: alpha {best[1]}, val error {err0:.4f} -> {best[0]:.4f}")
-    return stages, report
+    # features and true errors at the final estimates (for the fit-quality regressor)
+    x_final = np.empty((len(samples), d_len), np.float32)
+    for j, s in enumerate(samples):
+        x_final[j], _ = extract(greys[s.img], lgeom, spec, s.theta, s.frame)
+    final = np.stack([s.theta for s in samples])
+    errors = np.array(
+        [_point_error(geom, final[j : j + 1], gt[j : j + 1], eval_vertices) for j in
+         range(len(samples))]
+    )
+    return stages, report, (x_final, errors)
 
 
 def _point_error(
