@@ -112,6 +112,8 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if settings.workers > 1:
+            cv2.setNumThreads(1)  # one core per worker process; no nested thread pools
         pool = ThreadPoolExecutor(settings.compute_threads, thread_name_prefix="facetrack-track")
         loaded = model
         if loaded is None:

@@ -97,6 +97,6 @@ def stop_server(server: Server) -> None:
 
 @pytest.fixture(scope="session")
 def server(tmp_path_factory):
-    s = start_server(tmp_path_factory.mktemp("server"))
+    s = start_server(tmp_path_factory.mktemp("server"), workers=2)  # as deployed
     yield s
     stop_server(s)

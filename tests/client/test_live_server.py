@@ -5,11 +5,13 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import os
 import socket
 import subprocess
 import sys
 import time
 
+import httpx
 import numpy as np
 import pytest
 from websockets.asyncio.client import connect
@@ -196,30 +198,77 @@ def _wait_sessions_zero(server, timeout=10.0) -> None:
         time.sleep(0.1)
 
 
-def test_client_that_stops_reading_is_closed_and_others_go_on(server, jpegs):
+_SMALL_SNDBUF_SERVER = """
+import socket, sys, uvicorn
+s = socket.socket()
+s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 8192)  # inherited by accepted sockets
+s.bind(("127.0.0.1", 0))
+s.listen(16)
+print(s.getsockname()[1], flush=True)
+uvicorn.run("service.web.app:app_factory", factory=True, fd=s.fileno(), log_level="warning")
+"""
+
+
+@pytest.fixture()
+def small_buffer_server(tmp_path):
+    """The app under uvicorn on a socket with a small kernel send buffer, so that a client
+    that stops reading fills it within a second instead of after megabytes."""
+    from .conftest import Server
+
+    env = dict(os.environ, PYTHONPATH=str(REPO), FACETRACK_SEND_TIMEOUT_S="1.0",
+               FACETRACK_MAX_FPS="100", FACETRACK_WORKERS="1")  # fmt: skip
+    log = (tmp_path / "server.log").open("w")
+    proc = subprocess.Popen([sys.executable, "-c", _SMALL_SNDBUF_SERVER], cwd=REPO, env=env,
+                            stdout=subprocess.PIPE, stderr=log, text=True)  # fmt: skip
+    port = int(proc.stdout.readline())
+    server = Server(proc, port, log)
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            if httpx.get(server.http_url + "/readyz", timeout=1).status_code == 200:
+                break
+        except httpx.HTTPError:
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+    yield server
+    proc.terminate()
+    proc.wait(10)
+    proc.stdout.close()
+    log.close()
+
+
+def test_client_that_stops_reading_is_closed_and_others_go_on(small_buffer_server, jpegs):
+    server = small_buffer_server
+
     async def run():
         sock = socket.socket()
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
         sock.connect(("127.0.0.1", server.port))
         ws = await connect(server.ws_url, sock=sock, max_queue=1, ping_interval=None)
         await _hello(ws, mode="live", outputs={"points": True})
-        # send for a while, never read: replies pile up until the server gives up
+        # send, never read: the replies fill the socket buffers, the server's send blocks for
+        # send_timeout_s (1 s) and it drops the session while the client is still connected
         t0 = time.monotonic()
         i = 0
-        with contextlib.suppress(ConnectionClosed, OSError):
-            while time.monotonic() - t0 < 4:
+        freed_after = None
+        with contextlib.suppress(ConnectionClosed, OSError, TimeoutError):
+            while time.monotonic() - t0 < 20:
                 await asyncio.wait_for(ws.send(pack_frame(i, i * 40, jpegs[i % len(jpegs)])), 2)
                 i += 1
                 await asyncio.sleep(0.005)
-        # the server gave up on this client (send timeout 1 s) while it is still connected
-        await asyncio.to_thread(_wait_sessions_zero, server)
-        other = await _one_good_frame(server.ws_url, jpegs[0])
+                if i % 20 == 0:
+                    active = await asyncio.to_thread(server.metric, "facetrack_sessions_active")
+                    if active == 0:
+                        freed_after = time.monotonic() - t0
+                        break
+        other = await _one_good_frame(server.ws_url, jpegs[0])  # the server still serves
         ws.transport.abort()
-        return other, i
+        return other, freed_after
 
-    other, n_sent = asyncio.run(run())
+    other, freed_after = asyncio.run(run())
+    assert freed_after is not None, "the server kept a session whose client does not read"
     assert other["type"] == "frame"
-    assert n_sent > 0
     _wait_sessions_zero(server)
 
 

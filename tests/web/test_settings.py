@@ -27,3 +27,21 @@ def test_settings_from_env():
 def test_bad_settings_name_the_variable(env):
     with pytest.raises(ValueError, match="FACETRACK_"):
         settings_from_env(env)
+
+
+def test_nothing_is_read_at_import():
+    import subprocess
+    import sys
+
+    env = {"FACETRACK_MAX_SESSIONS": "not-a-number", "PATH": ""}
+    code = "import service.web.app, service.web.cli, client; print('ok')"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True)  # fmt: skip
+    assert out.stdout.strip() == "ok"
+
+
+def test_serve_subcommand_is_registered():
+    from service.cli import build_parser
+
+    args = build_parser().parse_args(["serve", "--port", "9", "--workers", "1"])
+    assert args.port == 9 and args.workers == 1 and callable(args.func)
