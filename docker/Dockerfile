@@ -17,12 +17,17 @@ ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_NO_INDEX=1 \
     PIP_FIND_LINKS=/wheels
+# matplotlib (with pillow, fonttools, ...: ~95 MB) only draws `facetrack track --plot`
+# pictures, never used by the server: left out unless --build-arg WITH_PLOTS=1.
+ARG WITH_PLOTS=0
 # Dependencies first, in their own layer: a change to the service's code reuses it.
 COPY wheels/ /wheels/
 # Install from the copied wheels only, then drop what a server never runs: the test suites
-# vendored in numpy/scipy/matplotlib; byte-code is compiled once, so start-up never writes it.
-RUN python3 -m venv /opt/venv \
-    && /opt/venv/bin/pip install --no-compile -r /wheels/requirements.txt \
+# vendored in numpy/scipy; byte-code is compiled once, so start-up never writes it.
+RUN if [ "$WITH_PLOTS" = 1 ]; then cp /wheels/requirements.txt /tmp/req.txt; \
+    else grep -v -i '^matplotlib' /wheels/requirements.txt > /tmp/req.txt; fi \
+    && python3 -m venv /opt/venv \
+    && /opt/venv/bin/pip install --no-compile -r /tmp/req.txt \
     && find /opt/venv -depth -type d \( -name tests -o -name __pycache__ \) \
         -path '*/site-packages/*' -exec rm -rf {} + \
     && /opt/venv/bin/python3 -m compileall -q -j 0 /opt/venv/lib

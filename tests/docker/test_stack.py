@@ -192,7 +192,8 @@ def _start_client(stack: Stack, name: str, *extra: str) -> tuple[subprocess.Pope
 
 def _n_lines(path: Path) -> int:
     try:
-        return sum(1 for _ in path.open())
+        with path.open() as fh:
+            return sum(1 for _ in fh)
     except FileNotFoundError:
         return 0
 
@@ -239,7 +240,8 @@ def _check_fba(path: Path, n_frames: int) -> None:
 
 
 def _check_jsonl(path: Path, n_frames: int) -> None:
-    seqs = [json.loads(line)["seq"] for line in path.open() if line.strip()]
+    with path.open() as fh:
+        seqs = [json.loads(line)["seq"] for line in fh if line.strip()]
     assert sorted(seqs) == list(range(n_frames)), "lost or repeated frames"
 
 
@@ -327,6 +329,7 @@ def test_two_sessions_on_two_replicas_survive_a_replica_crash(stack: Stack):
         for proc in procs:
             if proc.poll() is None:
                 proc.kill()
+                proc.wait()
     for s, p in zip(summaries, paths, strict=True):
         assert s["frames"] == n_frames, s
         assert s["dropped"] == 0 and s["errors"] == 0, s
@@ -371,6 +374,7 @@ def test_sigterm_closes_sessions_gracefully_and_client_resumes(stack: Stack):
     finally:
         if proc.poll() is None:
             proc.kill()
+            proc.wait()
     # uvicorn re-raises SIGTERM after its graceful shutdown: 143, not 137 (SIGKILL at the end
     # of the grace period).
     code = int(_inspect(victim, "{{.State.ExitCode}}"))
