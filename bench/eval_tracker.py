@@ -89,7 +89,7 @@ def eval_stills(model, held_out, geom) -> dict:
                 r = tr.detect(img)
                 th = None if not r.has_face else _theta_of(r)
                 if th is None:  # rejected by the quality check: still score the fit
-                    th = tr._fit_from(img, cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), th0).theta
+                    th = tr._fit_from(img, th0).theta
             else:
                 aam = model.paper["rgb"]
                 start = th0.copy()

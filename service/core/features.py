@@ -51,11 +51,18 @@ class FrameSpec:
     def __post_init__(self) -> None:
         if self.size < 32 or self.ref_scale <= 0 or self.n_bins < 2 or self.grid < 1:
             raise ValueError(f"invalid FrameSpec {self}")
+        if self.cell < 2 or self.cell % 2 or self.size % 2:
+            raise ValueError("FrameSpec: cell and size must be even (cells pool a stride-2 grid)")
 
     @property
     def desc_len(self) -> int:
         """Length of one landmark descriptor."""
         return self.grid * self.grid * self.n_bins
+
+    @property
+    def cell_offsets_first(self) -> float:
+        """Offset of a descriptor's first cell centre from its landmark, frame pixels."""
+        return -(self.grid - 1) / 2.0 * self.cell
 
     def cell_offsets(self) -> NDArray[np.float64]:
         """Offsets of the cell centres around a landmark, shape ``(grid*grid, 2)``."""
@@ -73,26 +80,25 @@ def frame_transform(
     ``scale_factor`` accounts for an image that was already resized by that factor.
     """
     k = spec.ref_scale / (scale * scale_factor)
-    # model roll rz rotates counter-clockwise in the model (y up) = clockwise-looking
-    # in the image; undo it
-    c, s = np.cos(rz), np.sin(rz)
-    rot = np.array([[c, -s], [s, c]]) * k
+    # model roll rz turns the face counter-clockwise as seen in the image; undo it
+    rot = _frame_linear(spec, rz, k)
     centre = np.array([spec.size / 2.0, spec.size / 2.0 + spec.centre_y * spec.ref_scale])
     t = centre - rot @ (np.array([tx, ty]) * scale_factor)
     return np.hstack([rot, t[:, None]])
 
 
 def face_frame(
-    image_grey: NDArray[np.uint8], spec: FrameSpec, pose: NDArray[np.float64]
+    image: NDArray[np.uint8], spec: FrameSpec, pose: NDArray[np.float64]
 ) -> tuple[NDArray[np.float32], NDArray[np.float64]]:
-    """Cut the normalised face frame for ``pose`` out of a grey image.
+    """Cut the normalised face frame for ``pose`` out of a grey or BGR image.
 
-    Downscaling by more than 1.5x first resizes the face region with area averaging, so
-    small and large faces look alike in the frame.
+    Only the region under the frame is converted to grey. When the face must shrink by
+    more than 4/3, the region is first halved with ``pyrDown`` (Gaussian, then decimation)
+    as often as needed, so small and large faces look alike in the frame.
 
     Parameters
     ----------
-    image_grey : ndarray of shape (H, W), uint8
+    image : ndarray of shape (H, W) or (H, W, 3), uint8
     spec : FrameSpec
     pose : ndarray of shape (6,), float64
         ``rx, ry, rz, tx, ty, scale``.
@@ -105,29 +111,41 @@ def face_frame(
     """
     _, _, rz, tx, ty, scale = pose
     k = spec.ref_scale / scale
-    src = image_grey
-    factor = 1.0
-    ox = oy = 0
-    if k < 1 / 1.5:
-        # area-resize the region around the face first
-        half = spec.size / k * 0.75
-        h, w = image_grey.shape
-        x0, x1 = int(max(0, tx - half)), int(min(w, tx + half + 1))
-        y0, y1 = int(max(0, ty - half)), int(min(h, ty + half + 1))
-        if x1 - x0 > 2 and y1 - y0 > 2:
-            factor = k * 1.25
-            roi = image_grey[y0:y1, x0:x1]
-            src = cv2.resize(roi, None, fx=factor, fy=factor, interpolation=cv2.INTER_AREA)
-            ox, oy = x0, y0
-    a = frame_transform(spec, tx - ox, ty - oy, scale, rz, factor)
-    frame = cv2.warpAffine(
-        src, a, (spec.size, spec.size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-    )
-    # full image → frame affine
-    a_full = a.copy()
-    a_full[:, :2] = a[:, :2] * factor
-    a_full[:, 2] = a[:, 2] - a_full[:, :2] @ np.array([ox, oy], dtype=np.float64)
+    h, w = image.shape[:2]
+    half = 0.75 * spec.size / k + 2.0
+    x0, x1 = int(max(0, tx - half)), int(min(w, tx + half + 1))
+    y0, y1 = int(max(0, ty - half)), int(min(h, ty + half + 1))
+    if x1 - x0 < 2 or y1 - y0 < 2:  # the face is off the image: use a border strip
+        x0, x1 = max(0, min(x0, w - 2)), max(2, min(x1, w))
+        y0, y1 = max(0, min(y0, h - 2)), max(2, min(y1, h))
+    roi = image[y0:y1, x0:x1]
+    if roi.ndim == 3:
+        roi = cv2.cvtColor(roi, cv2.COLOR_BGR2GRAY)
+    # roi pixel (u, v) = image (x0 + u, y0 + v); pyrDown's output pixel i is centred on input
+    # pixel 2 i, so after n levels u' = u / 2^n
+    n = 0
+    while k * 2**n < 0.75 and min(roi.shape) >= 8:
+        roi = cv2.pyrDown(roi)
+        n += 1
+    f = 0.5**n
+    lin = _frame_linear(spec, rz, k)
+    centre = np.array([spec.size / 2.0, spec.size / 2.0 + spec.centre_y * spec.ref_scale])
+    # image -> roi (level n): p' = f (p - o);  frame = (lin / f) p' + t
+    o = np.array([x0, y0], dtype=np.float64)
+    a_roi = np.empty((2, 3))
+    a_roi[:, :2] = lin / f
+    a_roi[:, 2] = centre - lin @ (np.array([tx, ty]) - o)
+    frame = cv2.warpAffine(roi, a_roi, (spec.size, spec.size), flags=cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)
+    a_full = np.empty((2, 3))
+    a_full[:, :2] = lin
+    a_full[:, 2] = centre - lin @ np.array([tx, ty])
     return frame.astype(np.float32), a_full
+
+
+def _frame_linear(spec: FrameSpec, rz: float, k: float) -> NDArray[np.float64]:
+    c, s = np.cos(rz), np.sin(rz)
+    return np.array([[c, -s], [s, c]]) * k
 
 
 def _cell_index(size: int, n_bins: int) -> NDArray[np.int64]:
@@ -152,10 +170,11 @@ def orientation_maps(frame: NDArray[np.float32], spec: FrameSpec) -> NDArray[np.
 
     Returns
     -------
-    maps : ndarray of shape (G, G, n_bins), float32
-        ``maps[i, j, b]``: orientation ``b`` summed over the ``cell`` x ``cell`` box whose
+    maps : ndarray of shape (G, G, 4, n_bins), float32
+        ``maps[i, j, 0, b]``: orientation ``b`` summed over the ``cell`` x ``cell`` box whose
         centre is frame pixel ``(2 j + cell/2 - 0.5, 2 i + cell/2 - 0.5)``;
-        ``G = size/2 - cell/2 + 1``.
+        ``G = size/2 - cell/2 + 1``. Corners 1-3 repeat the nodes ``(i, j+1)``,
+        ``(i+1, j)`` and ``(i+1, j+1)`` (zero past the edge).
     """
     gx = cv2.Sobel(frame, cv2.CV_32F, 1, 0, ksize=1)
     gy = cv2.Sobel(frame, cv2.CV_32F, 0, 1, ksize=1)
@@ -178,11 +197,18 @@ def orientation_maps(frame: NDArray[np.float32], spec: FrameSpec) -> NDArray[np.
     ).reshape(half, half, nb)
     k = spec.cell // 2
     g = half - k + 1
-    out = np.zeros((g, g, nb))
+    cell = np.zeros((g, g, nb))
     for dy in range(k):
         for dx in range(k):
-            out += pooled[dy : dy + g, dx : dx + g]
-    return out.astype(np.float32)
+            cell += pooled[dy : dy + g, dx : dx + g]
+    # stack each grid node with its right, lower and lower-right neighbours, so one gather
+    # fetches the four corners of a bilinear interpolation
+    out = np.zeros((g, g, 4, nb), np.float32)
+    out[:, :, 0] = cell
+    out[:, :-1, 1] = cell[:, 1:]
+    out[:-1, :, 2] = cell[1:, :]
+    out[:-1, :-1, 3] = cell[1:, 1:]
+    return out
 
 
 def sample_descriptors(
@@ -192,7 +218,7 @@ def sample_descriptors(
 
     Parameters
     ----------
-    maps : ndarray of shape (G, G, n_bins), float32
+    maps : ndarray of shape (G, G, 4, n_bins), float32
         From :func:`orientation_maps`.
     spec : FrameSpec
     points : ndarray of shape (K, 2), float64
@@ -202,24 +228,37 @@ def sample_descriptors(
     -------
     desc : ndarray of shape (K, desc_len), float32
     """
-    offs = spec.cell_offsets()
-    # frame pixel -> stride-2 grid coordinate of the cell box centred there
-    p = ((points[:, None, :] + offs[None]) - (spec.cell / 2 - 0.5)) * 0.5
-    p = p.reshape(-1, 2)
     g = maps.shape[0]
-    np.clip(p, 0, g - 1.001, out=p)
-    i = p.astype(np.int32)
-    f = (p - i).astype(np.float32)
-    i00 = i[:, 1] * g + i[:, 0]
-    vals = maps.reshape(g * g, -1)[np.concatenate([i00, i00 + 1, i00 + g, i00 + g + 1])]
-    vals = vals.reshape(4, len(i00), -1)
-    fx = f[:, 0:1]
-    fy = f[:, 1:2]
-    gx = 1 - fx
-    gy = 1 - fy
-    v = vals[0] * (gx * gy) + vals[1] * (fx * gy) + vals[2] * (gx * fy) + vals[3] * (fx * fy)
-    d = v.reshape(points.shape[0], spec.desc_len)
+    cells = _cell_grid(spec, g)
+    # landmark -> stride-2 grid coordinate of its first cell; cells sit at whole-grid steps
+    first = (points + spec.cell_offsets_first) * 0.5 - (spec.cell / 2 - 0.5) * 0.5
+    span = (spec.grid - 1) * (spec.cell // 2)
+    np.clip(first, 0, g - 1.001 - span, out=first)
+    i = first.astype(np.int32)
+    f = (first - i).astype(np.float32)
+    base = i[:, 1] * g + i[:, 0]
+    idx = (base[:, None] + cells[None, :]).ravel()  # (K * grid*grid,)
+    corners = maps.reshape(g * g, 4, -1)[idx]  # (K*cells, 4, n_bins)
+    fx, fy = f[:, 0], f[:, 1]
+    wts = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)
+    wts = np.repeat(wts, cells.size, axis=0)  # (K*cells, 4)
+    d = np.einsum("nkb,nk->nb", corners, wts).reshape(points.shape[0], spec.desc_len)
     n = np.sqrt(np.einsum("ij,ij->i", d, d))[:, None] + np.float32(1e-6)
     d = np.minimum(d / n, np.float32(spec.clip))
     n = np.sqrt(np.einsum("ij,ij->i", d, d))[:, None] + np.float32(1e-6)
     return d / n
+
+
+_CELL_GRID: dict[tuple, NDArray[np.int64]] = {}
+
+
+def _cell_grid(spec: FrameSpec, g: int) -> NDArray[np.int64]:
+    """Flat grid offsets of a descriptor's cells from its first cell (cached)."""
+    key = (spec.grid, spec.cell, g)
+    if key not in _CELL_GRID:
+        step = spec.cell // 2
+        yy, xx = np.mgrid[0 : spec.grid, 0 : spec.grid] * step
+        arr = (yy * g + xx).ravel().astype(np.int64)
+        arr.setflags(write=False)
+        _CELL_GRID[key] = arr
+    return _CELL_GRID[key]

@@ -76,6 +76,13 @@ def to_norm_delta(th_from: NDArray[np.float64], th_to: NDArray[np.float64]) -> N
 
 def apply_norm_delta(th: NDArray[np.float64], n: NDArray[np.float64]) -> NDArray[np.float64]:
     """Inverse of :func:`to_norm_delta`: ``th`` moved by the normalised update ``n``."""
+    if th.ndim == 1:  # the per-frame path: scalars, no broadcasting machinery
+        out = th + n
+        c, sn, s = np.cos(th[2]), np.sin(th[2]), th[5]
+        out[3] = th[3] + s * (c * n[3] + sn * n[4])
+        out[4] = th[4] + s * (-sn * n[3] + c * n[4])
+        out[5] = s * np.exp(n[5])
+        return out
     out = th + n
     rz = th[..., 2]
     s = th[..., 5]

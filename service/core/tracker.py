@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 
 from .face import AU, N_POSE, SU
 from .model import ActiveModel
-from .sdm import run_cascade, to_grey
+from .sdm import run_cascade
 from .types import Box, Pose, TrackResult, TrackStatus
 
 __all__ = ["Tracker", "TrackerOptions", "Calibration", "Candidate"]
@@ -200,8 +200,7 @@ class Tracker:
         """Stateless: find and fit a face in one image."""
         image = _check_image(image)
         t0 = time.perf_counter()
-        grey = to_grey(image)
-        cand = self._best_detection(image, grey, 0)
+        cand = self._best_detection(image, 0)
         ms = (time.perf_counter() - t0) * 1e3
         if cand is None or cand.error > self.model.error_threshold:
             return TrackResult(TrackStatus.LOST, 0, ms=ms)
@@ -231,11 +230,10 @@ class Tracker:
             )
         self._last_ts = ts
         t0 = time.perf_counter()
-        grey = to_grey(image)
         thr = self.model.error_threshold
         n_iters = 0
         if self._theta is None:
-            cand = self._best_detection(image, grey, ts)
+            cand = self._best_detection(image, ts)
             n_iters = self.options.refine_passes + 1
             if cand is not None and cand.error <= thr:
                 self._accept(cand.theta, cand.error)
@@ -246,8 +244,8 @@ class Tracker:
                 self._status = status
                 return TrackResult(status, ts, ms=(time.perf_counter() - t0) * 1e3)
         else:
-            th, err, n_iters = self._fit(image, grey, self._start(self._theta))
-            ok = err <= thr and self._plausible(th, grey.shape)
+            th, err, n_iters = self._fit(image, self._start(self._theta))
+            ok = err <= thr and self._plausible(th, image.shape)
             if ok:
                 self._bad = 0
                 self._recovering = 0
@@ -258,7 +256,7 @@ class Tracker:
                 status = TrackStatus.TRACKING if self._bad < self.options.max_bad_frames \
                     else TrackStatus.RECOVERING
                 if status is TrackStatus.RECOVERING:
-                    best = self._best_detection(image, grey, ts,
+                    best = self._best_detection(image, ts,
                                                 current=Candidate(th, err, "track"))
                     if best is not None and best.error <= thr:
                         self._bad = 0
@@ -273,7 +271,7 @@ class Tracker:
                             self._status = TrackStatus.LOST
                             return TrackResult(TrackStatus.LOST, ts,
                                                ms=(time.perf_counter() - t0) * 1e3)
-                if status is not TrackStatus.TRACKING and self._plausible(th, grey.shape):
+                if status is not TrackStatus.TRACKING and self._plausible(th, image.shape):
                     self._theta = th  # keep following while it is still plausible
                     self._last_err = err
                 elif status is TrackStatus.TRACKING and self._bad:
@@ -294,7 +292,7 @@ class Tracker:
         th[AU] = 0.0
         return th
 
-    def _fit(self, image: NDArray[np.uint8], grey: NDArray[np.uint8],
+    def _fit(self, image: NDArray[np.uint8],
              theta0: NDArray[np.float64]) -> tuple[NDArray[np.float64], float, int]:
         m = self.model
         if self.options.mode == "paper":
@@ -306,23 +304,23 @@ class Tracker:
             res = search(aam, image, m.geom, th0, au_lo=m.au_lo, au_hi=m.au_hi)
             return res.theta, res.error, res.n_iters
         fixed = self._su is not None
-        th, phi = run_cascade(grey, m.lgeom, m.spec, m.stages, theta0, fixed_su=fixed)
+        th, phi = run_cascade(image, m.lgeom, m.spec, m.stages, theta0, fixed_su=fixed)
         th[AU] = np.clip(th[AU], m.au_lo, m.au_hi)
         lim = 3.0 * m.su_sd
         th[SU] = np.clip(th[SU], m.su_mean - lim, m.su_mean + lim)
         return th, m.quality.predict(phi), len(m.stages)
 
-    def _fit_from(self, image, grey, theta0) -> Candidate:
-        th, err, _ = self._fit(image, grey, theta0)
+    def _fit_from(self, image, theta0) -> Candidate:
+        th, err, _ = self._fit(image, theta0)
         for _ in range(self.options.refine_passes):
-            th2, err2, _ = self._fit(image, grey, self._start(th))
+            th2, err2, _ = self._fit(image, self._start(th))
             if err2 <= err or not np.isfinite(err):
                 th, err = th2, err2
-        if not self._plausible(th, grey.shape):
+        if not self._plausible(th, image.shape):
             err = float("inf")
         return Candidate(th, err, "detect")
 
-    def _best_detection(self, image, grey, ts: int, current: Candidate | None = None
+    def _best_detection(self, image, ts: int, current: Candidate | None = None
                         ) -> Candidate | None:
         assert self.finder is not None
         boxes = self.finder(image, ts)[: self.options.max_candidates]
@@ -330,7 +328,7 @@ class Tracker:
         for b in boxes:
             th0 = self.model.pose_from_box(b.x, b.y, b.width, b.angle)
             th0[SU] = self.shape_units
-            c = self._fit_from(image, grey, th0)
+            c = self._fit_from(image, th0)
             cands.append(Candidate(c.theta, c.error, b.source))
         if not cands:
             return None
