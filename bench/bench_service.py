@@ -91,11 +91,13 @@ async def one_session(url: str, jpegs: list[bytes], seconds: float, out: dict) -
     async with TrackClient(url, frame={"encoding": "jpeg"}, mode="live", fps=25,
                            outputs={"json": True, "fba": True}, max_reconnects=0) as c:  # fmt: skip
         server_lat: list[float] = []
+        track_ms: list[float] = []
 
         async def recv() -> None:
             async for ev in c.events():
                 if isinstance(ev, FrameEvent):
                     server_lat.append(ev.reply.latency_ms)
+                    track_ms.append(ev.reply.track_ms)
 
         rt = asyncio.create_task(recv())
         t0 = time.perf_counter()
@@ -110,6 +112,7 @@ async def one_session(url: str, jpegs: list[bytes], seconds: float, out: dict) -
         await rt
         out.setdefault("rtt", []).extend(c.stats.latencies_ms)
         out.setdefault("srv", []).extend(server_lat)
+        out.setdefault("track", []).extend(track_ms)
         out["sent"] = out.get("sent", 0) + i
         out["done"] = out.get("done", 0) + end.n_frames
         out["dropped"] = out.get("dropped", 0) + end.n_dropped
@@ -131,7 +134,10 @@ def main() -> int:
     args = ap.parse_args()
     jpegs = load_jpegs(100)
     bare = bare_fps(jpegs)
-    print(f"bare single-process TrackingSession on 640x480 JPEG: {bare:.1f} fps")
+    print(
+        f"bare single-process TrackingSession on 640x480 JPEG: {bare:.1f} fps "
+        f"(load average {os.getloadavg()[0]:.2f})"
+    )
     proc, port = start_server(args.workers)
     url = f"ws://127.0.0.1:{port}/v1/track"
     rows = []
@@ -140,9 +146,11 @@ def main() -> int:
             r = asyncio.run(load(url, jpegs, n, args.seconds))
             rtt = np.array(r["rtt"]) if r["rtt"] else np.zeros(1)
             srv = np.array(r["srv"]) if r["srv"] else np.zeros(1)
+            trk = np.array(r["track"]) if r["track"] else np.zeros(1)
             fps = r["done"] / args.seconds
-            rows.append((n, n * 25, fps, fps / bare, *np.percentile(rtt, [50, 95, 99]),
-                         np.percentile(srv, 95), r["dropped"], r["sent"]))  # fmt: skip
+            pct = np.percentile(rtt, [50, 95, 99])
+            s95, t50 = np.percentile(srv, 95), np.median(trk)
+            rows.append((n, n * 25, fps, fps / bare, *pct, s95, t50, r["dropped"], r["sent"]))
             print(f"N={n:3d} done", flush=True)
     finally:
         proc.terminate()
