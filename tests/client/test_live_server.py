@@ -322,3 +322,33 @@ def test_memory_returns_to_baseline(server, jpegs):
     _wait_sessions_zero(server)
     grown = server.rss_kib() - base
     assert grown < 30_000, f"server RSS grew by {grown} KiB over 24 sessions"
+
+
+def test_server_shutdown_mid_stream_leaves_a_valid_fba(tmp_path):
+    """SIGTERM: uvicorn closes sessions with 1012; with no replica to resume on, the client
+    closes its file itself (last frame's tail + end code), so the .fba still decodes."""
+    from client.api import SessionClosed
+
+    from .conftest import start_server, stop_server
+
+    server = start_server(tmp_path, workers=1)
+    fba = tmp_path / "cut.fba"
+
+    async def run():
+        src = open_source(str(clip_path()), max_frames=N)
+        task = asyncio.create_task(
+            stream_source(
+                server.ws_url, src, mode="lossless", paced=True, fba_path=fba, max_reconnects=2
+            )  # fmt: skip
+        )
+        await asyncio.sleep(0.8)
+        server.proc.terminate()
+        with pytest.raises(SessionClosed):
+            await asyncio.wait_for(task, 30)
+
+    try:
+        asyncio.run(run())
+    finally:
+        stop_server(server)
+    frames = decode(fba.read_bytes())
+    assert 5 < len(frames) < N
