@@ -74,11 +74,13 @@ class Calibration:
     shape_units: tuple[float, ...]
     n_frames: int
     model_hash: str = ""
+    neutral_action_units: tuple[float, ...] = (0.0,) * 7
 
     def to_json(self) -> dict[str, object]:
         """JSON-ready dict."""
         return {"shape_units": list(self.shape_units), "n_frames": self.n_frames,
-                "model_hash": self.model_hash}
+                "model_hash": self.model_hash,
+                "neutral_action_units": list(self.neutral_action_units)}
 
     @classmethod
     def from_json(cls, d: dict) -> Calibration:
@@ -86,11 +88,14 @@ class Calibration:
         try:
             su = tuple(float(v) for v in d["shape_units"])
             n = int(d.get("n_frames", 0))
+            au = tuple(float(v) for v in d.get("neutral_action_units", (0.0,) * 7))
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"invalid calibration: {exc}") from None
         if len(su) != 14 or not all(np.isfinite(su)):
             raise ValueError("invalid calibration: shape_units must be 14 finite numbers")
-        return cls(su, n, str(d.get("model_hash", "")))
+        if len(au) != 7 or not all(np.isfinite(au)):
+            raise ValueError("invalid calibration: neutral_action_units must be 7 numbers")
+        return cls(su, n, str(d.get("model_hash", "")), au)
 
 
 @dataclass(frozen=True)
@@ -144,6 +149,8 @@ class Tracker:
     _recovering: int = field(default=0, init=False, repr=False)
     _su_samples: list = field(default_factory=list, init=False, repr=False)
     _su: NDArray[np.float64] | None = field(default=None, init=False, repr=False)
+    _au0: NDArray[np.float64] = field(default_factory=lambda: np.zeros(7), init=False,
+                                      repr=False)
     _calibration: Calibration | None = field(default=None, init=False, repr=False)
     _status: TrackStatus = field(default=TrackStatus.DETECTING, init=False, repr=False)
 
@@ -156,6 +163,7 @@ class Tracker:
         if cal is not None:
             self._calibration = cal
             self._su = np.array(cal.shape_units)
+            self._au0 = np.array(cal.neutral_action_units)
         if self.finder is None:
             self.finder = cascade_finder
 
@@ -173,10 +181,14 @@ class Tracker:
 
     @property
     def neutral_vertices(self) -> NDArray[np.float64] | None:
-        """The person's neutral face ``s_bar + S sigma`` (113, 3); None before calibration."""
+        """The person's neutral face ``s_bar + S sigma + A alpha_0`` (113, 3).
+
+        ``alpha_0`` is the person's resting expression in CANDIDE's units (the median over
+        the calibration frames); None before calibration.
+        """
         if self._su is None:
             return None
-        return self.model.geom.vertices(self._su, np.zeros(self.model.geom.au_basis.shape[2]))
+        return self.model.geom.vertices(self._su, self._au0)
 
     def calibration(self) -> dict | None:
         """The person's calibration as JSON, once fitted (None before)."""
@@ -185,6 +197,7 @@ class Tracker:
     def recalibrate(self) -> None:
         """Fit the shape units again from the next good frames."""
         self._su = None
+        self._au0 = np.zeros(self.model.geom.au_basis.shape[2])
         self._calibration = None
         self._su_samples.clear()
 
@@ -348,15 +361,18 @@ class Tracker:
         self._last_err = err
         n_cal = self.options.calibration_frames
         if self._su is None and n_cal > 0:
-            # near-neutral, well-fitted frames calibrate the person's shape
-            if err <= 0.8 * self.model.error_threshold and np.all(np.abs(th[AU]) < 0.5):
-                self._su_samples.append(th[SU].copy())
+            # well-fitted frames calibrate the person: the median over them is robust to
+            # the expressions among them
+            if err <= 0.8 * self.model.error_threshold:
+                self._su_samples.append(th.copy())
             if len(self._su_samples) >= n_cal:
-                su = np.median(np.stack(self._su_samples), axis=0)
-                self._su = su
-                self._calibration = Calibration(tuple(float(v) for v in su),
-                                                len(self._su_samples),
-                                                str(self.model.info.get("data_hash", "")))
+                samples = np.stack(self._su_samples)
+                self._su = np.median(samples[:, SU], axis=0)
+                self._au0 = np.median(samples[:, AU], axis=0)
+                self._calibration = Calibration(
+                    tuple(float(v) for v in self._su), len(self._su_samples),
+                    str(self.model.info.get("data_hash", "")),
+                    tuple(float(v) for v in self._au0))
 
     def _result(self, status: TrackStatus, ts: int, th: NDArray[np.float64], err: float,
                 n_iters: int, ms: float) -> TrackResult:
@@ -368,7 +384,8 @@ class Tracker:
         head = self.model.heads.get("ibug68")
         lms = head.points(g, th) if head is not None else np.zeros((0, 2))
         return TrackResult(status=status, timestamp_ms=ts, pose=Pose.from_array(th[:N_POSE]),
-                           action_units=th[AU].copy(), shape_units=th[SU].copy(), points=pts,
+                           action_units=th[AU] - self._au0, shape_units=th[SU].copy(),
+                           points=pts,
                            vertices=verts, landmarks=lms, error=float(err),
                            n_iters=int(n_iters),
                            converged=bool(err <= self.model.error_threshold), ms=ms)

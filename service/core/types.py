@@ -93,7 +93,8 @@ class TrackResult:
     timestamp_ms : int
     pose : Pose
     action_units : ndarray of shape (7,), float64
-        In ``ActionUnit`` order.
+        In ``ActionUnit`` order; relative to the person's resting expression once the
+        tracker has calibrated (``vertices`` stay absolute).
     shape_units : ndarray of shape (14,), float64
         The person's static shape (file order of the shape units).
     points : ndarray of shape (113, 2), float64
