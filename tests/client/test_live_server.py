@@ -50,8 +50,8 @@ def _stream(server, **kw):
 
 def test_lossless_clip_matches_bare_tracker_and_fba_decodes(server, model, clip_frames, tmp_path):
     fba = tmp_path / "clip.fba"
-    summary = _stream(server, mode="lossless", paced=False, encoding="bgr", fba_path=fba,
-                      jsonl_path=tmp_path / "clip.jsonl")  # fmt: skip
+    outs = {"jsonl_path": tmp_path / "clip.jsonl", "fap_path": tmp_path / "clip.fap"}
+    summary = _stream(server, mode="lossless", paced=False, encoding="bgr", fba_path=fba, **outs)
     assert summary.end is not None and summary.end.n_frames == N and not summary.errors
     replies = summary.replies
     assert [r["seq"] for r in replies] == list(range(N))
@@ -75,6 +75,25 @@ def test_lossless_clip_matches_bare_tracker_and_fba_decodes(server, model, clip_
     decoded = _facetrack("fba", "decode", str(fba)).stdout
     assert decoded.strip()
     assert len((tmp_path / "clip.jsonl").read_text().splitlines()) == N
+    from service.fap.fapfile import read_fap
+
+    fap = read_fap(tmp_path / "clip.fap")
+    assert len(fap.frames) == N and fap.frame_rate == 25
+    assert {int(k): v for k, v in fap.frames[7].faps.items()} == {
+        int(k): v for k, v in replies[7]["faps"].items()
+    }
+
+
+def test_image_folder_source(server, clip_frames, tmp_path):
+    import cv2
+
+    for i, img in enumerate(clip_frames[:6]):
+        cv2.imwrite(str(tmp_path / f"f{i:03d}.png"), img)
+    src = open_source(str(tmp_path), fps=10)
+    assert src.n_frames == 6
+    summary = asyncio.run(stream_source(server.ws_url, src, mode="lossless", paced=False,
+                                        encoding="png"))  # fmt: skip
+    assert [r["timestamp_ms"] for r in summary.replies] == [0, 100, 200, 300, 400, 500]
 
 
 def test_concurrent_sessions_are_independent(server):
