@@ -67,6 +67,47 @@ def bare_fps(jpegs: list[bytes]) -> float:
     return n / (time.perf_counter() - t0)
 
 
+def loop_lateness(jpegs: list[bytes]) -> np.ndarray:
+    """p50/p95/p99 ms by which a 1 ms asyncio sleep overruns while a thread tracks frames.
+
+    This is the situation inside one service worker (event loop + compute thread).
+    """
+    import threading
+
+    from service.core.model import ensure_model
+    from service.session import SessionOptions, TrackingSession
+    from service.web.frames import FrameSpec, decode_payload
+    from service.web.protocol import FrameEncoding
+
+    model = ensure_model()
+    spec = FrameSpec(FrameEncoding.JPEG, None, None, 1 << 24)
+    stop = threading.Event()
+
+    def work() -> None:
+        s = TrackingSession(model, SessionOptions(fps=25))
+        s.header()
+        i = 0
+        while not stop.is_set():
+            s.track(decode_payload(spec, jpegs[i % len(jpegs)]), i * 40)
+            i += 1
+
+    async def probe() -> list[float]:
+        late = []
+        for _ in range(500):
+            t = time.perf_counter()
+            await asyncio.sleep(0.001)
+            late.append((time.perf_counter() - t - 0.001) * 1000)
+        return late
+
+    th = threading.Thread(target=work)
+    th.start()
+    time.sleep(0.3)
+    late = asyncio.run(probe())
+    stop.set()
+    th.join()
+    return np.percentile(late, [50, 95, 99])
+
+
 def start_server(workers: int) -> tuple[subprocess.Popen, int]:
     with socket.socket() as sk:
         sk.bind(("127.0.0.1", 0))
@@ -137,6 +178,11 @@ def main() -> int:
     print(
         f"bare single-process TrackingSession on 640x480 JPEG: {bare:.1f} fps "
         f"(load average {os.getloadavg()[0]:.2f})"
+    )
+    late = loop_lateness(jpegs)
+    print(
+        f"event-loop wake-up lateness beside a tracking thread: p50/p95/p99 "
+        f"{late[0]:.2f} / {late[1]:.2f} / {late[2]:.2f} ms"
     )
     proc, port = start_server(args.workers)
     url = f"ws://127.0.0.1:{port}/v1/track"
