@@ -13,7 +13,7 @@ import logging
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -59,8 +59,8 @@ class QualityModel:
     bias: float
 
     def predict(self, phi: NDArray[np.float32]) -> float:
-        """Predicted landmark error of the features ``phi`` (D,)."""
-        return float((phi - self.mu) @ self.weights + self.bias)
+        """Predicted landmark error of the features ``phi`` (D,), at least 0."""
+        return max(0.0, float((phi - self.mu) @ self.weights + self.bias))
 
 
 @dataclass(frozen=True)
@@ -94,6 +94,9 @@ class ActiveModel:
         The paper's active model (``"grey"`` and ``"rgb"``) when built.
     heads : dict of str to MarkupHead
         Read-outs of the face as a landmark markup (``"ibug68"``, ``"imm58"``).
+    skin : SkinModel or None
+        The skin-colour model of the face finder (``detect.load_skin_model``), attached by
+        :func:`load_model`.
     """
 
     geom: FaceGeometry
@@ -110,6 +113,7 @@ class ActiveModel:
     info: dict = field(default_factory=dict)
     paper: object | None = None
     heads: dict = field(default_factory=dict)
+    skin: object | None = None
 
     @property
     def lgeom(self) -> FaceGeometry:
@@ -397,8 +401,11 @@ def save_model(model: ActiveModel, path: Path) -> None:
     tmp.replace(path)
 
 
-def load_model(path: Path) -> ActiveModel:
+def load_model(path: Path, *, with_skin: bool = True) -> ActiveModel:
     """Load a model written by :func:`save_model`.
+
+    With ``with_skin`` the skin-colour model of the face finder is attached too (built into
+    the model directory on first use).
 
     Raises
     ------
@@ -448,7 +455,14 @@ def load_model(path: Path) -> ActiveModel:
         info=header["info"],
         paper=paper,
         heads=heads,
+        skin=_skin_model() if with_skin else None,
     )
+
+
+def _skin_model():
+    from .detect import load_skin_model
+
+    return load_skin_model()
 
 
 def default_model_path(model_dir: Path | None = None) -> Path:
@@ -469,5 +483,5 @@ def ensure_model(
         model = build_model(data_dir, progress=say)
         save_model(model, path)
         say(f"model saved to {path} ({path.stat().st_size / 1e6:.1f} MB)")
-        return model
+        return replace(model, skin=_skin_model())
     return load_model(path)

@@ -14,7 +14,9 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["SynthFrame", "similarity_theta", "synthetic_sequence"]
+__all__ = [
+    "SynthFrame", "similarity_theta", "synthetic_sequence", "background_only", "insert_gaps",
+]
 
 
 @dataclass(frozen=True)
@@ -103,3 +105,52 @@ def synthetic_sequence(
         a_full[:, :2] = lin * k0
         pts = points @ a_full[:, :2].T + a_full[:, 2]
         yield SynthFrame(frame, pts, similarity_theta(theta, a_full), round(i * 1000 / fps))
+
+
+def background_only(
+    frame: NDArray[np.uint8], face_box: tuple[int, int, int, int], shift: int
+) -> NDArray[np.uint8]:
+    """The frame with the face (and the body below it) inpainted, shifted sideways.
+
+    Parameters
+    ----------
+    frame : ndarray of shape (H, W, 3), uint8
+    face_box : (x, y, width, height)
+        The face region, pixels.
+    shift : int
+        Horizontal shift (``np.roll``), pixels.
+    """
+    x, y, w, h = face_box
+    mask = np.zeros(frame.shape[:2], np.uint8)
+    cv2.rectangle(mask, (x - w // 3, y - h // 3), (x + w + w // 3, frame.shape[0]), 255, -1)
+    small = cv2.resize(frame, None, fx=0.5, fy=0.5)
+    msmall = cv2.resize(mask, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_NEAREST)
+    filled = cv2.resize(cv2.inpaint(small, msmall, 5, cv2.INPAINT_TELEA), frame.shape[1::-1])
+    out = np.where(mask[:, :, None] > 0, filled, frame)
+    return np.roll(out, shift, axis=1)
+
+
+def insert_gaps(
+    frames: list[NDArray[np.uint8]],
+    at: list[int],
+    n_gap: int,
+    kind: str,
+    face_box: tuple[int, int, int, int],
+) -> list[tuple[NDArray[np.uint8], str]]:
+    """Frames with ``n_gap`` face-free frames inserted before each index in ``at``.
+
+    ``kind`` is ``"blank"`` (mid grey) or ``"background"`` (:func:`background_only`).
+    Returns ``(frame, label)`` pairs, label ``"face"`` or ``"gap"``.
+    """
+    if kind not in ("blank", "background"):
+        raise ValueError(f"kind must be 'blank' or 'background', got {kind!r}")
+    seq: list[tuple[NDArray[np.uint8], str]] = []
+    k = 0
+    for g in sorted(at):
+        seq += [(f, "face") for f in frames[k:g]]
+        filler = (np.full_like(frames[g], 128) if kind == "blank"
+                  else background_only(frames[g], face_box, int(0.3 * frames[g].shape[1])))
+        seq += [(filler, "gap")] * n_gap
+        k = g
+    seq += [(f, "face") for f in frames[k:]]
+    return seq

@@ -47,6 +47,9 @@ class TrackerOptions:
         Detector candidates tried per re-detection.
     refine_passes : int
         Extra cascade passes after a detection start.
+    detector : str
+        ``"combined"`` (skin colour + Haar cascade + motion, ``detect.FaceFinder``) or
+        ``"cascade"`` (Haar cascade only).
     """
 
     mode: str = "default"
@@ -57,10 +60,13 @@ class TrackerOptions:
     max_candidates: int = 3
     refine_passes: int = 1
     min_scale_px: float = 8.0
+    detector: str = "combined"
 
     def __post_init__(self) -> None:
         if self.mode not in ("default", "paper"):
             raise ValueError(f"mode must be 'default' or 'paper', got {self.mode!r}")
+        if self.detector not in ("combined", "cascade"):
+            raise ValueError(f"detector must be 'combined' or 'cascade', got {self.detector!r}")
         if self.colour not in ("rgb", "grey"):
             raise ValueError(f"colour must be 'rgb' or 'grey', got {self.colour!r}")
         if self.calibration_frames < 0 or self.max_bad_frames < 1 or self.lost_after_frames < 1:
@@ -165,7 +171,12 @@ class Tracker:
             self._su = np.array(cal.shape_units)
             self._au0 = np.array(cal.neutral_action_units)
         if self.finder is None:
-            self.finder = cascade_finder
+            if self.options.detector == "combined" and self.model.skin is not None:
+                from .detect import FaceFinder
+
+                self.finder = FaceFinder(self.model.skin).candidates  # type: ignore[arg-type]
+            else:
+                self.finder = cascade_finder
 
     # -- public API ------------------------------------------------------------------------
 
@@ -205,6 +216,9 @@ class Tracker:
         """Forget the face and the timestamps (the calibration is kept)."""
         self._theta = None
         self._last_ts = None
+        reset = getattr(getattr(self.finder, "__self__", None), "reset", None)
+        if reset is not None:
+            reset()
         self._bad = 0
         self._recovering = 0
         self._status = TrackStatus.DETECTING

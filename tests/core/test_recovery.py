@@ -1,0 +1,71 @@
+"""Losing the face and finding it again on a real clip (issue 3)."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from service.core.synth import insert_gaps
+from service.core.tracker import Tracker
+from service.core.types import TrackStatus
+
+REACQUIRE_FRAMES = 5  # 0.2 s at 25 fps
+
+
+@pytest.fixture(scope="module")
+def frames(short_clip):
+    cap = cv2.VideoCapture(str(short_clip))
+    out = []
+    while len(out) < 130:
+        ok, f = cap.read()
+        if not ok:
+            break
+        out.append(f)
+    return out
+
+
+@pytest.mark.parametrize("kind", ["blank", "background"])
+def test_gap_is_reported_and_face_reacquired(model, frames, kind):
+    first = Tracker(model).track(frames[0], 0)
+    x0, y0 = first.points.min(0).astype(int)
+    x1, y1 = first.points.max(0).astype(int)
+    seq = insert_gaps(frames, [50, 90], 25, kind, (x0, y0, x1 - x0, y1 - y0))
+    tr = Tracker(model)
+    states = [tr.track(f, i * 40).status for i, (f, _) in enumerate(seq)]
+    labels = [lab for _, lab in seq]
+    i = 0
+    n_gaps = 0
+    while i < len(seq):
+        if labels[i] != "gap":
+            i += 1
+            continue
+        j = i
+        while j < len(seq) and labels[j] == "gap":
+            j += 1
+        n_gaps += 1
+        gap_states = states[i:j]
+        # at most max_bad_frames frames pass before the bad fit is flagged
+        assert sum(s is not TrackStatus.TRACKING for s in gap_states) >= (j - i) - 2
+        assert gap_states[-1] in (TrackStatus.LOST, TrackStatus.RECOVERING)
+        back = [s is TrackStatus.TRACKING for s in states[j : j + REACQUIRE_FRAMES + 1]]
+        assert any(back), f"not re-acquired within {REACQUIRE_FRAMES} frames"
+        i = j
+    assert n_gaps == 2
+
+
+def test_saved_calibration_reloads_to_the_same_parameters(model, frames, tmp_path):
+    tr = Tracker(model)
+    for i, f in enumerate(frames[:60]):
+        tr.track(f, i * 40)
+    cal = tr.calibration()
+    assert cal is not None and cal["n_frames"] >= 30
+    path = tmp_path / "cal.json"
+    path.write_text(json.dumps(cal))
+    again = Tracker(model, calibration_in=json.loads(path.read_text()))
+    assert again.calibration() == cal
+    np.testing.assert_allclose(again.shape_units, cal["shape_units"])
+    np.testing.assert_allclose(again.neutral_vertices, tr.neutral_vertices)
+    r1 = Tracker(model, calibration_in=cal).track(frames[70], 0)
+    r2 = again.track(frames[70], 0)
+    np.testing.assert_allclose(r1.points, r2.points)
