@@ -228,7 +228,9 @@ def iter_dataset(data_dir: str | Path) -> Iterator[Annotated]:
                         person="300vw" + pts.parent.parent.name, source="mmpose")
 
 
-def markup_targets(a: Annotated) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
+def markup_targets(
+    a: Annotated,
+) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
     """Target positions, CANDIDE vertices and weights for an annotated face.
 
     Returns

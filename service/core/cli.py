@@ -10,8 +10,6 @@ from pathlib import Path
 
 import numpy as np
 
-
-
 __all__ = ["register"]
 
 

@@ -159,8 +159,8 @@ def _box_to_pose(adaptations: list[Adaptation]) -> NDArray[np.float64]:
     rows_x, rows_y, rows_s = [], [], []
     for ad in adaptations:
         b = landmark_box(ad.ann.points)
-        rows_x.append(((ad.theta[3] - b.x) / b.width))
-        rows_y.append(((ad.theta[4] - b.y) / b.width))
+        rows_x.append((ad.theta[3] - b.x) / b.width)
+        rows_y.append((ad.theta[4] - b.y) / b.width)
         rows_s.append(ad.theta[5] / b.width)
     return np.array([np.median(rows_x), np.median(rows_y), np.median(rows_s)])
 

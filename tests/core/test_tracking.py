@@ -14,7 +14,7 @@ from service.core.face import SU
 from service.core.fitting import fit_landmarks
 from service.core.sdm import perturb_start, run_cascade, to_grey
 from service.core.synth import synthetic_sequence
-from service.core.tracker import Calibration, Tracker, TrackerOptions
+from service.core.tracker import Calibration, Tracker
 from service.core.types import TrackStatus
 
 
