@@ -55,7 +55,7 @@ def _capture(
             if not ok:
                 return
             ts = int((time.perf_counter() - t0) * 1000) if live else round(i * 1000.0 / fps)
-            yield img, ts
+            yield np.asarray(img, dtype=np.uint8), ts
             i += 1
     finally:
         cap.release()
@@ -102,7 +102,7 @@ def open_source(spec: str, *, fps: float | None = None, max_frames: int | None =
                 img = cv2.imread(str(f), cv2.IMREAD_COLOR)
                 if img is None:
                     raise ValueError(f"{f} is not a readable image")
-                yield img, round(i * 1000.0 / rate)
+                yield np.asarray(img, dtype=np.uint8), round(i * 1000.0 / rate)
 
         return Source(stills(), rate, first.shape[1], first.shape[0], len(files))
     if not path.is_file():

@@ -774,7 +774,7 @@ async def _upload_stream(
     frames: Iterator[np.ndarray | FrameError] | None = None
     try:
         try:
-            frames, n_total, video_fps = await loop.run_in_executor(
+            source, n_total, video_fps = await loop.run_in_executor(
                 pool, _frames_of, paths, settings.max_pixels
             )
         except (ValueError, FrameError) as exc:
@@ -785,6 +785,7 @@ async def _upload_stream(
         if n_total is not None:
             n_total = min(n_total, limit)
         opts = session_options(fps, options.fba, options.calibration)
+        frames = source  # closed in the finally below
         session = await loop.run_in_executor(pool, TrackingSession, app.state.model, opts)
         chunks: deque[bytes] = deque([session.header()])
         yield _line(UploadProgress(n_done=0, n_total=n_total).model_dump())
@@ -792,7 +793,7 @@ async def _upload_stream(
         i = 0
         while i < limit:
             try:
-                step = await loop.run_in_executor(pool, _upload_step, frames, session, i, fps)
+                step = await loop.run_in_executor(pool, _upload_step, source, session, i, fps)
             except (ValueError, FrameError) as exc:
                 yield _line({"type": "error", "code": "bad_frame", "seq": i, "message": str(exc)})
                 i += 1

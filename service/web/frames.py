@@ -160,8 +160,8 @@ def decode_payload(spec: FrameSpec, data: bytes | memoryview) -> NDArray[np.uint
 
     Returns
     -------
-    image : ndarray of shape (H, W, 3) or (H, W), uint8
-        BGR for colour encodings, grey for ``GREY``.
+    image : ndarray of shape (H, W, 3), uint8
+        BGR (a ``GREY`` frame is replicated to three channels).
 
     Raises
     ------
@@ -170,8 +170,8 @@ def decode_payload(spec: FrameSpec, data: bytes | memoryview) -> NDArray[np.uint
     """
     width, height = check_payload(spec, data)
     buf = np.frombuffer(data, dtype=np.uint8)
-    if spec.encoding is FrameEncoding.GREY:
-        return buf.reshape(height, width)
+    if spec.encoding is FrameEncoding.GREY:  # the tracker takes BGR (it greys it itself)
+        return np.asarray(cv2.cvtColor(buf.reshape(height, width), cv2.COLOR_GRAY2BGR))
     if spec.encoding is FrameEncoding.BGR:
         return buf.reshape(height, width, 3)
     if spec.encoding is FrameEncoding.JPEG and not bytes(data[-16:]).rstrip(b"\x00").endswith(
@@ -182,4 +182,4 @@ def decode_payload(spec: FrameSpec, data: bytes | memoryview) -> NDArray[np.uint
     image = cv2.imdecode(buf, cv2.IMREAD_COLOR)
     if image is None or image.shape[:2] != (height, width):
         raise FrameError(ErrorCode.UNDECODABLE, f"{spec.encoding} image could not be decoded")
-    return image
+    return np.asarray(image, dtype=np.uint8)
