@@ -40,8 +40,12 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-MODEL_FORMAT = 1
+MODEL_FORMAT = 2
 DEFAULT_MODEL_NAME = "default.npz"
+
+
+class ModelFormatError(ValueError):
+    """The model file was written by another version of the trainer."""
 
 
 def _ro(a: NDArray) -> NDArray:
@@ -322,8 +326,12 @@ def build_model(
 def _train_quality(
     greys, crops, geom, spec, landmarks, stages, x_final, err_final, su_mean, rng
 ) -> tuple[QualityModel, float]:
-    """Regress the true landmark error from the final features; add far-off negatives."""
-    from .sdm import extract
+    """Regress the true landmark error from the last stage's features; add far-off starts.
+
+    The far-off starts (half to one face width away, much too small or large) run through
+    the cascade like any start, and are labelled with their true error after it.
+    """
+    from .sdm import _point_error, run_cascade
 
     lgeom = geom.subset(landmarks)
     neg_x = []
@@ -336,11 +344,11 @@ def _train_quality(
         th[3] += np.cos(ang) * dist
         th[4] += np.sin(ang) * dist
         th[5] *= float(np.exp(rng.choice([-1, 1]) * rng.uniform(0.35, 0.7)))
-        phi, _ = extract(greys[i], lgeom, spec, th)
+        th_end, phi = run_cascade(greys[i], lgeom, spec, stages, th)
         neg_x.append(phi)
-        neg_y.append(0.5)
+        neg_y.append(_point_error(geom, th_end[None], crops[i].theta[None], IBUG68.vertices))
     x = np.concatenate([x_final, np.stack(neg_x)])
-    y = np.concatenate([np.minimum(err_final, 0.5), np.array(neg_y)])[:, None]
+    y = np.minimum(np.concatenate([err_final, np.array(neg_y)]), 0.5)[:, None]
     mu, w, b = fit_ridge(x.astype(np.float32), y, 1.0)
     q = QualityModel(_ro(mu), _ro(w[:, 0]), float(b[0]))
     pred_pos = (x_final - mu) @ w[:, 0] + b[0]
@@ -422,7 +430,7 @@ def load_model(path: Path, *, with_skin: bool = True) -> ActiveModel:
             raise ValueError(f"{path} is not a facetrack model")
         header = json.loads(bytes(z["header"]).decode())
         if header.get("format") != MODEL_FORMAT:
-            raise ValueError(f"{path}: model format {header.get('format')}, need {MODEL_FORMAT}"
+            raise ModelFormatError(f"{path}: model format {header.get('format')}, need {MODEL_FORMAT}"
                              " (rebuild with `facetrack model build`)")
         a = {k: _ro(z[k]) for k in z.files if k != "header"}
     geom = FaceGeometry(a["geom_mean"], a["geom_shape"], a["geom_au"], a["geom_faces"])
@@ -477,11 +485,15 @@ def ensure_model(
 ) -> ActiveModel:
     """Load the default model, building it from ``data_dir`` first when absent."""
     path = default_model_path(model_dir)
-    if not path.exists():
-        say = progress or (lambda m: print(m, file=sys.stderr, flush=True))
+    say = progress or (lambda m: print(m, file=sys.stderr, flush=True))
+    if path.exists():
+        try:
+            return load_model(path)
+        except ModelFormatError as exc:
+            say(f"{exc}: rebuilding")
+    else:
         say(f"model {path} not found: building it from {data_dir or settings.data_dir()}")
-        model = build_model(data_dir, progress=say)
-        save_model(model, path)
-        say(f"model saved to {path} ({path.stat().st_size / 1e6:.1f} MB)")
-        return replace(model, skin=_skin_model())
-    return load_model(path)
+    model = build_model(data_dir, progress=say)
+    save_model(model, path)
+    say(f"model saved to {path} ({path.stat().st_size / 1e6:.1f} MB)")
+    return replace(model, skin=_skin_model())

@@ -227,7 +227,7 @@ def train_cascade(
         Per stage: chosen alpha, validation point error before and after (fraction of the
         model's inter-ocular distance).
     final : (features (n, D) float32, errors (n,) float64)
-        Features at each sample's final estimate and its true point error.
+        Each sample's last-stage input features and its true point error after the cascade.
     """
     n_img = len(greys)
     samples: list[_Sample] = []
@@ -283,10 +283,8 @@ def train_cascade(
         )
         if progress:
             progress(f"stage {k + 1}: alpha {best[1]}, val error {err0:.4f} -> {best[0]:.4f}")
-    # features and true errors at the final estimates (for the fit-quality regressor)
-    x_final = np.empty((len(samples), d_len), np.float32)
-    for j, s in enumerate(samples):
-        x_final[j], _ = extract(greys[s.img], lgeom, spec, s.theta, s.frame)
+    # the last stage's input features and the true errors after it (fit-quality regressor)
+    x_final = x
     final = np.stack([s.theta for s in samples])
     errors = np.array(
         [_point_error(geom, final[j : j + 1], gt[j : j + 1], eval_vertices) for j in
@@ -324,17 +322,17 @@ def run_cascade(
     theta : ndarray of shape (27,), float64
         The final estimate.
     phi : ndarray of shape (D,), float32
-        Features at the final estimate (in the last frame), for the fit-quality estimate.
+        The last stage's input features, for the fit-quality estimate.
     """
     th = theta0.copy()
     frame = None
+    phi = np.zeros(0, np.float32)
     for st in stages:
         phi, frame = extract(grey, lgeom, spec, th, None if reframe else frame)
         n = cascade_step(st, phi)
         if fixed_su:
             n[SU] = 0.0
         th = apply_norm_delta(th, n)
-    phi, _ = extract(grey, lgeom, spec, th, frame)
     return th, phi
 
 
