@@ -710,9 +710,13 @@ def decode(data: bytes) -> list[FbaFrame]:
 
 # --------------------------------------------------------------------------- encoder
 
-#: FAPs the tracker drives (jaw, lips, eyelids, eyebrows, head rotation).
+#: FAPs the tracker drives (jaw, lips, eyelids, eyebrows, head rotation). Besides the
+#: vertical jaw/lip FAPs it codes thrust_jaw (14) and push_b_lip / push_t_lip (16, 17): the
+#: tracker's jaw-drop unit swings the chin back in z as it opens, and without FAP 14 that
+#: motion is lost (up to 0.2 inter-ocular distances at the chin on a real clip).
 DEFAULT_MASK: frozenset[Fap] = frozenset(
-    Fap(i) for i in (*range(3, 14), *range(19, 23), *range(31, 39), 48, 49, 50, *range(51, 61))
+    Fap(i)
+    for i in (*range(3, 15), 16, 17, *range(19, 23), *range(31, 39), 48, 49, 50, *range(51, 61))
 )
 
 #: The tracker's FAPs without the right-hand partners: with ``interpolate=True`` (mask type 2)
