@@ -33,11 +33,16 @@ sys.path.insert(0, str(ROOT))
 
 from service import settings  # noqa: E402
 from service.core.aam import search as aam_search  # noqa: E402
-from service.core.adaptations import fit_dataset  # noqa: E402
 from service.core.annotations import markup_targets  # noqa: E402
 from service.core.detect import box_iou, detect_cascade, landmark_box  # noqa: E402
 from service.core.face import SU  # noqa: E402
-from service.core.model import BuildOptions, build_model, ensure_model  # noqa: E402
+from service.core.model import (  # noqa: E402
+    BuildOptions,
+    build_model,
+    ensure_model,
+    load_model,
+    save_model,
+)
 from service.core.synth import synthetic_sequence  # noqa: E402
 from service.core.tracker import Tracker, TrackerOptions  # noqa: E402
 
@@ -57,11 +62,23 @@ def log(msg: str) -> None:
 
 
 def landmark_error(geom, theta, ann, *, inner: bool = False) -> float:
-    """Mean distance of the corresponding landmarks over the IOD (inner: no jaw)."""
+    """Mean distance of the corresponding CANDIDE vertices over the IOD (inner: no jaw)."""
     t, v, w = markup_targets(ann)
     keep = w >= 0.6 if inner else np.ones(len(v), bool)
     p = geom.project(theta, v[keep])
     return float(np.linalg.norm(p - t[keep], axis=1).mean() / ann.iod)
+
+
+#: Markup points outside the jaw contour (iBUG 17-67; IMM: all but the jaw path 0-12).
+INNER = {"ibug68": np.arange(17, 68), "imm58": np.arange(13, 58)}
+
+
+def markup_error(model, theta, ann, *, inner: bool = False) -> float:
+    """Mean distance of all markup points (read out by the model's markup head) over IOD."""
+    head = model.heads[ann.markup.name]
+    p = head.points(model.geom, theta)
+    idx = INNER[ann.markup.name] if inner else np.arange(len(p))
+    return float(np.linalg.norm(p[idx] - ann.points[idx], axis=1).mean() / ann.iod)
 
 
 def person_folds(adaptations, k: int, rng) -> list[set[str]]:
@@ -71,7 +88,8 @@ def person_folds(adaptations, k: int, rng) -> list[set[str]]:
 
 
 def eval_stills(model, held_out, geom) -> dict:
-    res = {m: {"before": [], "after": [], "after_inner": []} for m in ("default", "paper")}
+    res = {m: {"before": [], "after": [], "after_inner": [], "markup_before": [],
+               "markup_after": [], "markup_after_inner": []} for m in ("default", "paper")}
     n_miss = 0
     for ad in held_out:
         img = cv2.imread(str(ad.ann.image_path), cv2.IMREAD_COLOR)
@@ -87,7 +105,7 @@ def eval_stills(model, held_out, geom) -> dict:
             if mode == "default":
                 tr = Tracker(model, TrackerOptions(), finder=lambda im, ts, b=best: [b])
                 r = tr.detect(img)
-                th = None if not r.has_face else _theta_of(r)
+                th = None if not r.has_face else _theta_of(r, tr)
                 if th is None:  # rejected by the quality check: still score the fit
                     th = tr._fit_from(img, th0).theta
             else:
@@ -98,14 +116,18 @@ def eval_stills(model, held_out, geom) -> dict:
             res[mode]["before"].append(e0)
             res[mode]["after"].append(landmark_error(geom, th, ad.ann))
             res[mode]["after_inner"].append(landmark_error(geom, th, ad.ann, inner=True))
+            res[mode]["markup_before"].append(markup_error(model, th0, ad.ann))
+            res[mode]["markup_after"].append(markup_error(model, th, ad.ann))
+            res[mode]["markup_after_inner"].append(markup_error(model, th, ad.ann, inner=True))
     return {"n": len(held_out), "detector_misses": n_miss, **res}
 
 
-def _theta_of(r) -> np.ndarray:
+def _theta_of(r, tracker=None) -> np.ndarray:
+    """Absolute parameters of a result (action units back from neutral-relative)."""
     th = np.zeros(27)
     th[:6] = r.pose.as_array()
     th[6:20] = r.shape_units
-    th[20:] = r.action_units
+    th[20:] = r.action_units + (tracker._au0 if tracker is not None else 0.0)
     return th
 
 
@@ -125,13 +147,11 @@ def eval_synth(model, held_out, geom, rng, n_seq: int, n_frames: int) -> dict:
                 if not r.has_face:
                     errs[si, k] = np.inf
                     continue
-                t, v, _ = markup_targets(ad.ann)
-                # markup targets in the frame: transform the still's targets like the points
-                tt = ad.ann.markup.mix @ fr.points
-                p = r.points[v]
                 iod = np.linalg.norm(fr.points[ad.ann.markup.eye_outer[0]]
                                      - fr.points[ad.ann.markup.eye_outer[1]])
-                errs[si, k] = float(np.linalg.norm(p - tt, axis=1).mean() / iod)
+                head = model.heads[ad.ann.markup.name]
+                p = head.points(model.geom, _theta_of(r, tr))
+                errs[si, k] = float(np.linalg.norm(p - fr.points, axis=1).mean() / iod)
         finite = np.where(np.isfinite(errs), errs, np.nan)
         key = mode if mode == "default" else f"paper_{colour}"
         bins = [float(np.nanmean(finite[:, j:j + 25])) for j in range(0, n_frames, 25)]
@@ -262,10 +282,18 @@ def summarise_cv(folds: list[dict]) -> dict:
         b = np.concatenate([f[mode]["before"] for f in folds])
         a = np.concatenate([f[mode]["after"] for f in folds])
         ai = np.concatenate([f[mode]["after_inner"] for f in folds])
-        out[mode] = {"n": int(len(a)), "before_mean": float(b.mean()),
-                     "after_mean": float(a.mean()), "after_median": float(np.median(a)),
-                     "after_inner_mean": float(ai.mean()),
-                     "converged": float(np.mean(a < FAIL))}
+        mb = np.concatenate([f[mode]["markup_before"] for f in folds])
+        ma = np.concatenate([f[mode]["markup_after"] for f in folds])
+        mi = np.concatenate([f[mode]["markup_after_inner"] for f in folds])
+        out[mode] = {"n": int(len(a)), "vertices_before_mean": float(b.mean()),
+                     "vertices_after_mean": float(a.mean()),
+                     "vertices_after_median": float(np.median(a)),
+                     "vertices_after_inner_mean": float(ai.mean()),
+                     "markup_before_mean": float(mb.mean()),
+                     "markup_after_mean": float(ma.mean()),
+                     "markup_after_median": float(np.median(ma)),
+                     "markup_after_inner_mean": float(mi.mean()),
+                     "converged": float(np.mean(ma < FAIL))}
     out["detector_misses"] = int(sum(f["detector_misses"] for f in folds))
     out["n_held_out"] = int(sum(f["n"] for f in folds))
     return out
@@ -287,13 +315,22 @@ def main() -> int:
     rng = np.random.default_rng(0)
     if sections & {"cv", "synth"}:
         log("fitting all annotated faces once")
-        fits = fit_dataset(data_dir, data_dir / "candide3" / "candide3.wfm")
+        from service.core.annotations import iter_dataset
+        from service.core.model import _cached_fits
+
+        fits = _cached_fits(data_dir, data_dir / "candide3" / "candide3.wfm",
+                            list(iter_dataset(data_dir)), 2, None)
         folds = person_folds(fits[0], args.folds, rng)
         cv_rows, synth_rows = [], []
         for fi, held in enumerate(folds):
             log(f"fold {fi + 1}/{len(folds)}: training without {len(held)} people")
-            model = build_model(data_dir, BuildOptions(
-                fits=fits, person_filter=lambda p, h=held: p not in h), progress=log)
+            fold_path = args.out.parent / f"fold{fi + 1}of{len(folds)}.npz"
+            if fold_path.exists():
+                model = load_model(fold_path)
+            else:
+                model = build_model(data_dir, BuildOptions(
+                    fits=fits, person_filter=lambda p, h=held: p not in h), progress=log)
+                save_model(model, fold_path)
             held_out = [a for a in fits[0] if a.ann.person in held]
             sub = [held_out[i] for i in rng.permutation(len(held_out))[: args.max_held_out]]
             if "cv" in sections:
