@@ -13,6 +13,7 @@
 # model into /models at start when it is absent (or run `facetrack model build` once).
 
 FROM python:3.11-slim AS build
+LABEL org.facetrack.stage="build"
 ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_NO_INDEX=1 \
@@ -36,7 +37,8 @@ RUN /opt/venv/bin/pip install --no-deps /app/facetrack-*.whl \
     && /opt/venv/bin/pip uninstall --yes pip setuptools
 
 FROM python:3.11-slim
-LABEL org.opencontainers.image.title="facetrack" \
+LABEL org.facetrack.stage="runtime" \
+      org.opencontainers.image.title="facetrack" \
       org.opencontainers.image.description="CANDIDE-3 face tracking service with MPEG-4 FBA output"
 # An unprivileged user with a fixed uid, so mounted volumes can be chowned to it.
 RUN groupadd --system --gid 10001 facetrack \

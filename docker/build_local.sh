@@ -186,10 +186,18 @@ PY
 build_image() {
     log "docker build -t $IMAGE"
     local t0=$SECONDS
-    # (the legacy builder's deprecation notice is noise here: BuildKit is not installable)
-    docker build --quiet -t "$IMAGE" -f "$HERE/Dockerfile" "$CONTEXT" 2>&1 >/dev/null \
-        | { grep -v -e "DEPRECATED: The legacy builder" -e "buildx component" \
-            -e "docs.docker.com/go/buildx" -e '^ *$' || true; } >&2
+    # The build stage is tagged too, so that pruning the untagged leftovers of earlier builds
+    # (below) keeps the layer cache of the dependency install.
+    local target
+    for target in build runtime; do
+        local args=(-t "$IMAGE")
+        [[ "$target" == build ]] && args=(--target build -t "${IMAGE%%:*}:build-cache")
+        # (the legacy builder's deprecation notice is noise here: BuildKit is not installable)
+        docker build --quiet "${args[@]}" -f "$HERE/Dockerfile" "$CONTEXT" 2>&1 >/dev/null \
+            | { grep -v -e "DEPRECATED: The legacy builder" -e "buildx component" \
+                -e "docs.docker.com/go/buildx" -e '^ *$' || true; } >&2
+    done
+    docker image prune --force --filter label=org.facetrack.stage >/dev/null
     log "built $IMAGE in $((SECONDS - t0)) s, $(docker image inspect -f '{{.Size}}' "$IMAGE" \
         | awk '{printf "%.0f MB", $1/1e6}')"
 }

@@ -9,7 +9,9 @@
 #
 # Environment: PYTHON (default .venv/bin/python, else python3), FACETRACK_MODELS (a host folder
 # with a built default.npz to mount instead of building the model in the stack; default: the
-# host's own model folder when it has one), FACETRACK_DOCKER_STATE (default /tmp/facetrack-docker).
+# host's own model folder when it holds a model this code loads, as after `make model`; else
+# the stack's `model` service builds one, ~11 min on 2 busy cores),
+# FACETRACK_DOCKER_STATE (default /tmp/facetrack-docker).
 set -euo pipefail
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
@@ -52,11 +54,13 @@ PIP="$PYTHON -m pip" bash docker/build_local.sh all
 
 if [[ -z "${FACETRACK_MODELS:-}" ]]; then
     host_models="$("$PYTHON" -c 'from service.settings import model_dir; print(model_dir())')"
-    if [[ -f "$host_models/default.npz" ]]; then
+    # Only a model this code can load (an outdated format would make the stack rebuild it).
+    if [[ -f "$host_models/default.npz" ]] \
+        && "$PYTHON" -m service.cli model info "$host_models/default.npz" >/dev/null 2>&1; then
         export FACETRACK_MODELS="$host_models"
         log "mounting the host's model folder $FACETRACK_MODELS"
     else
-        log "no host model: the stack's model service builds it from the data directory"
+        log "no usable host model: the stack's model service builds it from the data directory"
     fi
 fi
 

@@ -149,7 +149,7 @@ def stack():
         t0 = time.monotonic()
         # Runs the one-shot `model` service first (builds the model unless FACETRACK_MODELS
         # points at a folder that has one), then the replicas, then nginx once they are healthy.
-        s.compose("up", "-d", "--scale", f"app={N_REPLICAS}", timeout=900)
+        s.compose("up", "-d", "--scale", f"app={N_REPLICAS}", timeout=1800)
         s.timings["compose_up_s"] = time.monotonic() - t0
         for c in s.containers("app"):
             s.wait_healthy(c)
