@@ -45,13 +45,15 @@ spec:
           envFrom:
             - configMapRef:
                 name: facetrack-config
+          # Training peaks at 3-4 GiB resident and takes ~11 min of 1.5 busy cores; serve a
+          # model built once (a PVC instead of the emptyDir below) where starts must be fast.
           resources:
             requests:
-              cpu: 500m
-              memory: 512Mi
-            limits:
               cpu: "1"
-              memory: 1Gi
+              memory: 4Gi
+            limits:
+              cpu: "2"
+              memory: 6Gi
           securityContext: &container-security
             allowPrivilegeEscalation: false
             readOnlyRootFilesystem: true
