@@ -50,6 +50,10 @@ class TrackerOptions:
     detector : str
         ``"combined"`` (skin colour + Haar cascade + motion, ``detect.FaceFinder``) or
         ``"cascade"`` (Haar cascade only).
+    start_scales : tuple of float
+        Box sizes (relative) tried as starts for each detector candidate.
+    min_box_agreement : float
+        A detection's fitted mesh must overlap its box by this IoU to be considered.
     """
 
     mode: str = "default"
@@ -61,6 +65,8 @@ class TrackerOptions:
     refine_passes: int = 1
     min_scale_px: float = 8.0
     detector: str = "combined"
+    start_scales: tuple[float, ...] = (0.85, 1.0, 1.18)
+    min_box_agreement: float = 0.3
 
     def __post_init__(self) -> None:
         if self.mode not in ("default", "paper"):
@@ -123,6 +129,15 @@ def _check_image(image: object) -> NDArray[np.uint8]:
     return image
 
 
+def _mesh_box(model: ActiveModel, theta: NDArray[np.float64]) -> Box:
+    """Landmark-box convention box of the fitted face (its iBUG-68 read-out, or vertices)."""
+    from .detect import landmark_box
+
+    head = model.heads.get("ibug68")
+    pts = head.points(model.geom, theta) if head is not None else model.geom.project(theta)
+    return landmark_box(pts, source="mesh")
+
+
 def cascade_finder(image: NDArray[np.uint8], timestamp_ms: int) -> list[Box]:
     """Stateless face finder: OpenCV's frontal Haar cascade."""
     from .detect import detect_cascade
@@ -159,6 +174,8 @@ class Tracker:
                                       repr=False)
     _calibration: Calibration | None = field(default=None, init=False, repr=False)
     _status: TrackStatus = field(default=TrackStatus.DETECTING, init=False, repr=False)
+    #: Accepted detections per candidate source (``"combined"``, ``"cascade"``, ...).
+    detection_sources: dict = field(default_factory=dict, init=False)
 
     def __post_init__(self) -> None:
         if self.options.mode == "paper" and not self.model.paper:
@@ -349,17 +366,30 @@ class Tracker:
 
     def _best_detection(self, image, ts: int, current: Candidate | None = None
                         ) -> Candidate | None:
+        """Fit every detector candidate (at several sizes) and the current track; best wins.
+
+        A detection's fit must also agree with its box (mesh box IoU), so a degenerate fit
+        (a shrunken or drifted mesh that happens to score well) is never accepted.
+        """
+        from .detect import box_iou
+
         assert self.finder is not None
         boxes = self.finder(image, ts)[: self.options.max_candidates]
         cands = [] if current is None else [current]
         for b in boxes:
-            th0 = self.model.pose_from_box(b.x, b.y, b.width, b.angle)
-            th0[SU] = self.shape_units
-            c = self._fit_from(image, th0)
-            cands.append(Candidate(c.theta, c.error, b.source))
+            for k in self.options.start_scales:
+                th0 = self.model.pose_from_box(b.x, b.y, b.width * k, b.angle)
+                th0[SU] = self.shape_units
+                c = self._fit_from(image, th0)
+                if box_iou(_mesh_box(self.model, c.theta), b) < self.options.min_box_agreement:
+                    continue
+                cands.append(Candidate(c.theta, c.error, b.source))
         if not cands:
             return None
-        return min(cands, key=lambda c: c.error)
+        best = min(cands, key=lambda c: c.error)
+        if best.source != "track" and best.error <= self.model.error_threshold:
+            self.detection_sources[best.source] = self.detection_sources.get(best.source, 0) + 1
+        return best
 
     def _plausible(self, th: NDArray[np.float64], shape: tuple[int, ...]) -> bool:
         h, w = shape[:2]
