@@ -430,8 +430,9 @@ def load_model(path: Path, *, with_skin: bool = True) -> ActiveModel:
             raise ValueError(f"{path} is not a facetrack model")
         header = json.loads(bytes(z["header"]).decode())
         if header.get("format") != MODEL_FORMAT:
-            raise ModelFormatError(f"{path}: model format {header.get('format')}, need {MODEL_FORMAT}"
-                             " (rebuild with `facetrack model build`)")
+            raise ModelFormatError(
+                f"{path}: model format {header.get('format')}, need {MODEL_FORMAT}"
+                " (rebuild with `facetrack model build`)")
         a = {k: _ro(z[k]) for k in z.files if k != "header"}
     geom = FaceGeometry(a["geom_mean"], a["geom_shape"], a["geom_au"], a["geom_faces"])
     stages = tuple(
