@@ -108,11 +108,11 @@ def loop_lateness(jpegs: list[bytes]) -> np.ndarray:
     return np.percentile(late, [50, 95, 99])
 
 
-def start_server(workers: int) -> tuple[subprocess.Popen, int]:
+def start_server(workers: int, compute: str) -> tuple[subprocess.Popen, int]:
     with socket.socket() as sk:
         sk.bind(("127.0.0.1", 0))
         port = sk.getsockname()[1]
-    env = dict(os.environ, PYTHONPATH=str(REPO), FACETRACK_MAX_FPS="0")
+    env = dict(os.environ, PYTHONPATH=str(REPO), FACETRACK_MAX_FPS="0", FACETRACK_COMPUTE=compute)
     mod = ["-m", "service.cli", "serve"]
     cmd = [sys.executable, *mod, "--port", str(port), "--workers", str(workers),
            "--log-level", "warning"]  # fmt: skip
@@ -172,6 +172,13 @@ def main() -> int:
     ap.add_argument("--sessions", type=int, nargs="+", default=[1, 4, 8, 16])
     ap.add_argument("--seconds", type=float, default=8.0)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument(
+        "--compute",
+        nargs="+",
+        default=["thread"],
+        choices=["thread", "process"],
+        help="session hosts to compare (FACETRACK_COMPUTE), one server each",
+    )
     args = ap.parse_args()
     jpegs = load_jpegs(100)
     bare = bare_fps(jpegs)
@@ -184,35 +191,40 @@ def main() -> int:
         f"event-loop wake-up lateness beside a tracking thread: p50/p95/p99 "
         f"{late[0]:.2f} / {late[1]:.2f} / {late[2]:.2f} ms"
     )
-    proc, port = start_server(args.workers)
-    url = f"ws://127.0.0.1:{port}/v1/track"
-    rows = []
-    try:
-        for n in args.sessions:
-            r = asyncio.run(load(url, jpegs, n, args.seconds))
-            rtt = np.array(r["rtt"]) if r["rtt"] else np.zeros(1)
-            srv = np.array(r["srv"]) if r["srv"] else np.zeros(1)
-            trk = np.array(r["track"]) if r["track"] else np.zeros(1)
-            fps = r["done"] / args.seconds
-            pct = np.percentile(rtt, [50, 95, 99])
-            s95, t50 = np.percentile(srv, 95), np.median(trk)
-            rows.append((n, n * 25, fps, fps / bare, *pct, s95, t50, r["dropped"], r["sent"]))
-            print(f"N={n:3d} done", flush=True)
-    finally:
-        proc.terminate()
-        proc.wait(20)
-    print()
-    print(f"workers={args.workers}  seconds={args.seconds:g}  bare={bare:.1f} fps")  # fmt: skip
-    print(
-        "| N | offered fps | served fps | served / bare | RTT p50 ms | p95 | p99 "
-        "| server p95 ms | dropped / sent |"
-    )
-    print("|---|---|---|---|---|---|---|---|---|")
-    for n, off, fps, ratio, p50, p95, p99, s95, dr, sent in rows:
+    for compute in args.compute:
+        proc, port = start_server(args.workers, compute)
+        url = f"ws://127.0.0.1:{port}/v1/track"
+        rows = []
+        try:
+            for n in args.sessions:
+                r = asyncio.run(load(url, jpegs, n, args.seconds))
+                rtt = np.array(r["rtt"]) if r["rtt"] else np.zeros(1)
+                srv = np.array(r["srv"]) if r["srv"] else np.zeros(1)
+                trk = np.array(r["track"]) if r["track"] else np.zeros(1)
+                fps = r["done"] / args.seconds
+                pct = np.percentile(rtt, [50, 95, 99])
+                s95, t50 = np.percentile(srv, 95), np.median(trk)
+                rows.append((n, n * 25, fps, fps / bare, *pct, s95, t50, r["dropped"], r["sent"]))
+                print(f"{compute} N={n:3d} done", flush=True)
+        finally:
+            proc.terminate()
+            proc.wait(20)
+        print()
         print(
-            f"| {n} | {off} | {fps:.1f} | {ratio:.2f} | {p50:.1f} | {p95:.1f} | {p99:.1f} "
-            f"| {s95:.1f} | {dr} / {sent} |"
+            f"compute={compute}  workers={args.workers}  seconds={args.seconds:g}  "
+            f"bare={bare:.1f} fps  load average now {os.getloadavg()[0]:.2f}"
         )
+        print(
+            "| N | offered fps | served fps | served / bare | RTT p50 ms | p95 | p99 "
+            "| server latency p95 ms | server track p50 ms | dropped / sent |"
+        )
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        for n, off, fps, ratio, p50, p95, p99, s95, t50, dr, sent in rows:
+            print(
+                f"| {n} | {off} | {fps:.1f} | {ratio:.2f} | {p50:.1f} | {p95:.1f} | {p99:.1f} "
+                f"| {s95:.1f} | {t50:.1f} | {dr} / {sent} |"
+            )
+        print()
     return 0
 
 

@@ -22,7 +22,6 @@ from collections import deque
 from collections.abc import AsyncIterator, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +34,7 @@ from starlette.websockets import WebSocketDisconnect
 
 from service.session import SessionFrame, SessionOptions, TrackingSession
 
+from .compute import Frame, ProcessHost, SessionHandle, ThreadHost
 from .frames import FrameError, FrameSpec, check_payload, decode_payload
 from .metrics import CONTENT_TYPE_LATEST, Metrics
 from .protocol import (
@@ -120,12 +120,20 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
             loaded = await asyncio.get_running_loop().run_in_executor(
                 pool, load_service_model, settings
             )
+        host: ThreadHost | ProcessHost
+        if settings.compute == "process":
+            host = ProcessHost(settings.model_path)
+            await host.start()
+        else:
+            host = ThreadHost(loaded, pool)
         app.state.model = loaded
         app.state.pool = pool
+        app.state.host = host
         try:
             yield
         finally:
             app.state.model = None
+            host.shutdown()
             pool.shutdown(wait=True, cancel_futures=True)
 
     app = FastAPI(
@@ -203,15 +211,6 @@ def app_factory() -> FastAPI:
 # WebSocket sessions
 
 
-@dataclass
-class _Frame:
-    seq: int
-    flags: int
-    timestamp_ms: int
-    payload: bytes
-    t_recv: float
-
-
 class _Closed(Exception):
     """The session is over; ``code``/``reason`` say how (``code=None``: socket is gone)."""
 
@@ -229,10 +228,9 @@ class _Connection:
         self.settings: WebSettings = app.state.settings
         self.metrics: Metrics = app.state.metrics
         self.gate: _Gate = app.state.gate
-        self.pool: ThreadPoolExecutor = app.state.pool
-        self.model = app.state.model
+        self.host: ThreadHost | ProcessHost = app.state.host
         self.send_lock = asyncio.Lock()
-        self.session: TrackingSession | None = None
+        self.session: SessionHandle | None = None
         self.hello: Hello | None = None
         self.spec: FrameSpec | None = None
         self.session_id = ""
@@ -245,10 +243,10 @@ class _Connection:
         self.pending_reset = False
         self.calibration: dict[str, Any] | None = None
         # live mode: one slot; lossless mode: a bounded queue (None = end of input)
-        self.slot: _Frame | None = None
+        self.slot: Frame | None = None
         self.slot_event = asyncio.Event()
         self.input_done = False
-        self.queue: asyncio.Queue[_Frame | None] = asyncio.Queue(maxsize=self.settings.max_queue)
+        self.queue: asyncio.Queue[Frame | None] = asyncio.Queue(maxsize=self.settings.max_queue)
 
     # -- sending -------------------------------------------------------------------------
 
@@ -288,6 +286,9 @@ class _Connection:
             log.exception("session %s failed", self.session_id)
             await self._close(CloseCode.INTERNAL_ERROR, "internal error")
         finally:
+            if self.session is not None:
+                with contextlib.suppress(Exception):
+                    await asyncio.shield(self.session.close())
             self.session = None
             self.slot = None
 
@@ -370,17 +371,16 @@ class _Connection:
             hello.frame.encoding, hello.frame.width, hello.frame.height, self.settings.max_pixels
         )
         options = session_options(hello.fps, hello.fba, hello.calibration)
-        loop = asyncio.get_running_loop()
-        self.session = await loop.run_in_executor(self.pool, TrackingSession, self.model, options)
+        self.session = await self.host.open(uuid.uuid4().hex, options)
         header = b""
         if hello.resume is not None:
             r = hello.resume
             self.session_id = r.session_id
             self.n_frames, self.n_dropped, self.last_seq = r.n_frames, r.n_dropped, r.last_seq
-            self.session.resume()  # no header; the first chunk continues the client's file
+            await self.session.resume()  # no header; the first chunk continues the client's file
         else:
             self.session_id = uuid.uuid4().hex
-            header = self.session.header()
+            header = await self.session.header()
         self.calibration = dict(hello.calibration) if hello.calibration else None
         fba = header if hello.outputs.fba else b""
         ready = Ready(
@@ -413,7 +413,7 @@ class _Connection:
             self.slot_event.set()
         await worker  # re-raises _Closed from the worker
         assert self.session is not None
-        end = self.session.end()
+        end = await self.session.end()
         fba = end if hello.outputs.fba else b""
         reply = EndReply(
             n_frames=self.n_frames,
@@ -424,7 +424,7 @@ class _Connection:
         await self._send(reply.model_dump_json(), fba)
         raise _Closed(end_code[0], end_code[1])
 
-    async def _put(self, item: _Frame | None, worker: asyncio.Task[None]) -> None:
+    async def _put(self, item: Frame | None, worker: asyncio.Task[None]) -> None:
         """Queue a lossless frame; while the queue is full, reading stops (backpressure)."""
         put = asyncio.ensure_future(self.queue.put(item))
         done, _ = await asyncio.wait({put, worker}, return_when=asyncio.FIRST_COMPLETED)
@@ -494,7 +494,7 @@ class _Connection:
             if self.pending_reset:
                 flags |= FrameFlag.RESET
                 self.pending_reset = False
-            frame = _Frame(seq, flags, ts, bytes(payload), t_recv)
+            frame = Frame(seq, flags, ts, bytes(payload), t_recv)
             if hello.mode is Mode.LOSSLESS:
                 await self._put(frame, worker)
             else:
@@ -507,7 +507,7 @@ class _Connection:
         self.n_dropped += 1
         self.metrics.drops.inc()
 
-    async def _next_frame(self, hello: Hello) -> _Frame | None:
+    async def _next_frame(self, hello: Hello) -> Frame | None:
         if hello.mode is Mode.LOSSLESS:
             return await self.queue.get()
         while self.slot is None:
@@ -519,7 +519,6 @@ class _Connection:
         return frame
 
     async def _process_loop(self, hello: Hello) -> None:
-        loop = asyncio.get_running_loop()
         period = 1.0 / self.settings.max_fps if self.settings.max_fps > 0 else 0.0
         next_start = 0.0
         mode = str(hello.mode)
@@ -534,9 +533,7 @@ class _Connection:
             next_start = time.perf_counter() + period
             assert self.session is not None and self.spec is not None
             try:
-                out = await loop.run_in_executor(
-                    self.pool, _track_frame, self.session, self.spec, frame
-                )
+                out = await self.session.track(self.spec, frame)
             except FrameError as exc:
                 await self._error(exc.code, str(exc), frame.seq)
                 continue
@@ -558,7 +555,7 @@ class _Connection:
                 self.calibration = cal
                 await self._send(CalibrationReply(calibration=cal).model_dump_json())
 
-    def _reply(self, hello: Hello, frame: _Frame, sf: SessionFrame, latency_ms: float) -> str:
+    def _reply(self, hello: Hello, frame: Frame, sf: SessionFrame, latency_ms: float) -> str:
         r = sf.result
         o = hello.outputs
         d = r.to_json(with_points=o.points) if (o.json_params or o.points) else {}
@@ -588,32 +585,6 @@ class _Connection:
             ),
         )
         return reply.model_dump_json(exclude_none=True)
-
-
-@dataclass(frozen=True)
-class _Tracked:
-    frame: SessionFrame
-    track_ms: float
-    reinit: bool
-    calibration: dict[str, Any] | None
-
-
-def _track_frame(session: TrackingSession, spec: FrameSpec, frame: _Frame) -> _Tracked:
-    """Pool side: decode, track, map, encode one frame (one call per session at a time)."""
-    t0 = time.perf_counter()
-    image = decode_payload(spec, frame.payload)
-    if frame.flags & FrameFlag.RESET:
-        session.reset()
-    if frame.flags & FrameFlag.INTRA:
-        session.force_intra()
-    n_reinits = session.n_reinits
-    try:
-        out = session.track(image, frame.timestamp_ms)
-    except ValueError as exc:
-        code = ErrorCode.TIMESTAMP_BACKWARDS if "timestamp" in str(exc) else ErrorCode.BAD_FRAME
-        raise FrameError(code, f"tracker refused the frame: {exc}") from None
-    ms = (time.perf_counter() - t0) * 1000.0
-    return _Tracked(out, ms, session.n_reinits > n_reinits, session.calibration())
 
 
 def session_options(

@@ -32,6 +32,9 @@ class FrameError(ValueError):
         super().__init__(message)
         self.code = code
 
+    def __reduce__(self) -> tuple[type[FrameError], tuple[ErrorCode, str]]:
+        return (FrameError, (self.code, str(self)))  # picklable across the compute process
+
 
 @dataclass(frozen=True)
 class FrameSpec:

@@ -40,6 +40,9 @@ class WebSettings:
     send_timeout_s : float
         A reply that cannot be written for this long (the client stopped reading) closes the
         session with 4009.
+    compute : {"thread", "process"}
+        Where a worker runs its sessions: a thread pool in the worker (default) or one spawned
+        compute process per worker (the event loop never waits for the tracker's GIL).
     compute_threads : int
         Threads per worker process that run decode + track + encode off the event loop.
     max_upload_bytes : int
@@ -62,6 +65,7 @@ class WebSettings:
     max_queue: int = 8
     idle_timeout_s: float = 30.0
     send_timeout_s: float = 10.0
+    compute: str = "thread"
     compute_threads: int = 1
     max_upload_bytes: int = 512 * 1024 * 1024
     max_upload_frames: int = 100_000
@@ -86,6 +90,8 @@ class WebSettings:
         for name in ("idle_timeout_s", "send_timeout_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"FACETRACK_{name.upper()} must be positive")
+        if self.compute not in ("thread", "process"):
+            raise ValueError("FACETRACK_COMPUTE must be 'thread' or 'process'")
         if self.max_fps < 0:
             raise ValueError("FACETRACK_MAX_FPS must be 0 (unlimited) or positive")
 
@@ -115,7 +121,7 @@ def settings_from_env(environ: Mapping[str, str] | None = None) -> WebSettings:
                 kwargs[f.name] = frozenset(k.strip() for k in raw.split(",") if k.strip())
             elif f.name == "model_path":
                 kwargs[f.name] = Path(raw)
-            elif f.name == "host":
+            elif f.name in ("host", "compute"):
                 kwargs[f.name] = raw
             elif f.name.endswith("_s") or f.name == "max_fps":
                 kwargs[f.name] = float(raw)

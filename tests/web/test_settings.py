@@ -14,16 +14,19 @@ def test_settings_from_env():
         "FACETRACK_MAX_FPS": "12.5",
         "FACETRACK_MODEL_PATH": "/tmp/m",
         "FACETRACK_IDLE_TIMEOUT_S": "2",
+        "FACETRACK_COMPUTE": "process",
         "OTHER": "x",
     })  # fmt: skip
     assert s.api_keys == frozenset({"a", "b"}) and s.max_sessions == 3 and s.max_fps == 12.5
     assert s.model_path == Path("/tmp/m") and s.idle_timeout_s == 2.0
+    assert s.compute == "process"
     assert settings_from_env({}) == WebSettings()
 
 
 @pytest.mark.parametrize("env", [{"FACETRACK_MAX_SESSIONS": "many"},
                                  {"FACETRACK_MAX_SESSIONS": "0"},
-                                 {"FACETRACK_SEND_TIMEOUT_S": "-1"}])  # fmt: skip
+                                 {"FACETRACK_SEND_TIMEOUT_S": "-1"},
+                                 {"FACETRACK_COMPUTE": "gpu"}])  # fmt: skip
 def test_bad_settings_name_the_variable(env):
     with pytest.raises(ValueError, match="FACETRACK_"):
         settings_from_env(env)

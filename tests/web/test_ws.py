@@ -343,3 +343,24 @@ def test_resume_splices_a_valid_stream(app_factory, jpegs):
     frames = decode(stream)
     assert len(frames) == 10
     assert [f.is_intra for f in frames][6]
+
+
+def test_process_host_gives_the_same_replies_as_the_thread_host(app_factory, jpegs):
+    """FACETRACK_COMPUTE=process: the sessions live in a compute child process."""
+
+    def run(**kw):
+        with TestClient(app_factory(**kw)) as c, c.websocket_connect(URL) as ws:
+            open_session(ws)
+            for i in range(8):
+                ws.send_bytes(frame(i, i * 40, jpegs[i]))
+            out = []
+            for _ in range(8):
+                msg, chunk = recv_reply(ws)
+                out.append((msg["pose"], msg["faps"], msg["status"], chunk))
+            # refused in the compute host: the FrameError crosses the process boundary
+            ws.send_bytes(frame(99, 10_000, jpegs[0][: len(jpegs[0]) // 2]))
+            err, _ = recv_reply(ws)
+            assert err["code"] == "undecodable"
+            return out
+
+    assert run(compute="process") == run(compute="thread")
