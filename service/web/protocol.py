@@ -161,10 +161,16 @@ class FbaOptions(_Model):
     """Options of the session's MPEG-4 FBA encoder."""
 
     intra_period: int | None = Field(
-        default=None, ge=1, le=100000, description="Most frames between intra frames (250)."
+        default=None,
+        ge=1,
+        le=100000,
+        description="Most frames between intra frames (default: the encoder's).",
     )
     fap_quant: int | None = Field(
-        default=None, ge=0, le=31, description="FAP quantiser scale 0-31 (8; 0: lossless)."
+        default=None,
+        ge=0,
+        le=31,
+        description="FAP quantiser scale 0-31 (0: lossless; default: the encoder's).",
     )
     mask: list[int] | None = Field(
         default=None,
