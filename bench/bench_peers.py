@@ -387,7 +387,8 @@ def eval_synth(model, anns, peer, n_seq: int, n_frames: int, hog_rel, rng) -> di
         data, data / "candide3" / "candide3.wfm", n_workers=1, anns=[pool[i] for i in pick]
     )
     stills = accepted[:n_seq]
-    rel = np.asarray(hog_rel if hog_rel is not None else (0.0, 0.0, 1.0, 1.0))
+    # fallback (e.g. --limit runs on IMM only): the relation measured on all HELEN-test stills
+    rel = np.asarray(hog_rel if hog_rel is not None else (0.0, -0.085, 1.03, 1.03))
     meths = ("ours_track", "dlib_prev", "dlib_haar")
     errs = {m: np.full((len(stills), n_frames), np.inf) for m in meths}
     inner = {m: np.full((len(stills), n_frames), np.nan) for m in meths}
