@@ -45,15 +45,16 @@ spec:
           envFrom:
             - configMapRef:
                 name: facetrack-config
-          # Training peaks at 3-4 GiB resident and takes ~11 min of 1.5 busy cores; serve a
-          # model built once (a PVC instead of the emptyDir below) where starts must be fast.
+          # Training peaks above 6 GiB resident (a 6 GiB limit was OOM-killed) and takes
+          # ~11 min of 1.5 busy cores; serve a model built once (a PVC instead of the emptyDir
+          # below) where starts must be fast.
           resources:
             requests:
               cpu: "1"
-              memory: 4Gi
+              memory: 8Gi
             limits:
               cpu: "2"
-              memory: 6Gi
+              memory: 10Gi
           securityContext: &container-security
             allowPrivilegeEscalation: false
             readOnlyRootFilesystem: true
