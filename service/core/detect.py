@@ -792,3 +792,37 @@ def _moving_fraction(moving: NDArray[np.bool_], b: Box) -> float:
     if x1 <= x0 or y1 <= y0:
         return 0.0
     return float(moving[y0:y1, x0:x1].mean())
+
+
+def detect_cascade_rotated(
+    image_bgr: NDArray[np.uint8],
+    angles_deg: tuple[float, ...] = (-25.0, 25.0),
+    options: DetectorOptions | None = None,
+) -> list[Box]:
+    """The Haar cascade on copies of the image rotated by ``angles_deg``, best first.
+
+    For faces tilted beyond what the upright cascade accepts (about ±15°). A face found in
+    the copy rotated counter-clockwise by ``a`` degrees is tilted clockwise by ``a``: its box
+    is mapped back to the original image with ``angle = radians(a)``.
+
+    Parameters
+    ----------
+    image_bgr : ndarray of shape (H, W, 3) or (H, W), uint8
+    angles_deg : tuple of float
+        Counter-clockwise rotations to try.
+    options : DetectorOptions, optional
+    """
+    image = _check_bgr(image_bgr, allow_grey=True)
+    grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    h, w = grey.shape
+    out: list[Box] = []
+    for a in angles_deg:
+        m = cv2.getRotationMatrix2D((w / 2.0, h / 2.0), a, 1.0)
+        rotated = cv2.warpAffine(grey, m, (w, h), flags=cv2.INTER_LINEAR,
+                                 borderMode=cv2.BORDER_REPLICATE)
+        inv = cv2.invertAffineTransform(m)
+        for b in detect_cascade(rotated, options):
+            x, y = inv @ np.array([b.x, b.y, 1.0])
+            out.append(Box(float(x), float(y), b.width, b.height, float(np.radians(a)),
+                           b.score, "cascade"))
+    return sorted(out, key=lambda b: -b.score)

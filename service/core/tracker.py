@@ -54,6 +54,10 @@ class TrackerOptions:
         Box sizes (relative) tried as starts for each detector candidate.
     min_box_agreement : float
         A detection's fitted mesh must overlap its box by this IoU to be considered.
+    rotated_search_every : int
+        When the finder has nothing, every this many searches the cascade also looks at
+        the full-resolution frame, upright and rotated by ±25° (small or tilted faces);
+        0 disables it.
     """
 
     mode: str = "default"
@@ -67,6 +71,7 @@ class TrackerOptions:
     detector: str = "combined"
     start_scales: tuple[float, ...] = (0.85, 1.0, 1.18)
     min_box_agreement: float = 0.3
+    rotated_search_every: int = 3
 
     def __post_init__(self) -> None:
         if self.mode not in ("default", "paper"):
@@ -174,6 +179,7 @@ class Tracker:
                                       repr=False)
     _calibration: Calibration | None = field(default=None, init=False, repr=False)
     _status: TrackStatus = field(default=TrackStatus.DETECTING, init=False, repr=False)
+    _n_searches: int = field(default=0, init=False, repr=False)
     #: Accepted detections per candidate source (``"combined"``, ``"cascade"``, ...).
     detection_sources: dict = field(default_factory=dict, init=False)
 
@@ -375,6 +381,16 @@ class Tracker:
 
         assert self.finder is not None
         boxes = self.finder(image, ts)[: self.options.max_candidates]
+        self._n_searches += 1
+        if not boxes and self.options.rotated_search_every and (
+                self._n_searches % self.options.rotated_search_every == 1):
+            from .detect import DetectorOptions, detect_cascade, detect_cascade_rotated
+
+            # the finder's cascade works on a reduced frame; look harder: full resolution,
+            # upright and tilted
+            fine = DetectorOptions(cascade_max_side=max(image.shape[:2]))
+            boxes = (detect_cascade(image, fine)
+                     or detect_cascade_rotated(image, options=fine))[: self.options.max_candidates]
         cands = [] if current is None else [current]
         for b in boxes:
             for k in self.options.start_scales:
