@@ -204,6 +204,20 @@ class Tracker:
     # -- public API ------------------------------------------------------------------------
 
     @property
+    def error_threshold(self) -> float:
+        """Fit error above which a frame counts as badly fitted, in this mode's units.
+
+        Default mode: the model's learnt threshold on the predicted landmark error. Paper
+        mode: 1.5 x the texture variance the eigentextures leave unexplained (the mean
+        residual per pixel of a converged fit is about that unexplained share; measured on
+        a real clip: 0.16-0.21 tracked, 0.30-0.57 a face width off).
+        """
+        if self.options.mode == "paper":
+            ve = self.model.paper[self.options.colour].info.get("variance_explained", 0.8)
+            return 1.5 * (1.0 - float(ve))
+        return self.model.error_threshold
+
+    @property
     def status(self) -> TrackStatus:
         """The state reported with the last frame."""
         return self._status
@@ -252,7 +266,7 @@ class Tracker:
         t0 = time.perf_counter()
         cand = self._best_detection(image, 0)
         ms = (time.perf_counter() - t0) * 1e3
-        if cand is None or cand.error > self.model.error_threshold:
+        if cand is None or cand.error > self.error_threshold:
             return TrackResult(TrackStatus.LOST, 0, ms=ms)
         return self._result(TrackStatus.TRACKING, 0, cand.theta, cand.error,
                             self.options.refine_passes + 1, ms)
@@ -280,7 +294,7 @@ class Tracker:
             )
         self._last_ts = ts
         t0 = time.perf_counter()
-        thr = self.model.error_threshold
+        thr = self.error_threshold
         n_iters = 0
         if self._theta is None:
             cand = self._best_detection(image, ts)
@@ -403,7 +417,7 @@ class Tracker:
         if not cands:
             return None
         best = min(cands, key=lambda c: c.error)
-        if best.source != "track" and best.error <= self.model.error_threshold:
+        if best.source != "track" and best.error <= self.error_threshold:
             self.detection_sources[best.source] = self.detection_sources.get(best.source, 0) + 1
         return best
 
@@ -423,7 +437,7 @@ class Tracker:
         if self._su is None and n_cal > 0:
             # well-fitted frames calibrate the person: the median over them is robust to
             # the expressions among them
-            if err <= 0.8 * self.model.error_threshold:
+            if err <= 0.8 * self.error_threshold:
                 self._su_samples.append(th.copy())
             if len(self._su_samples) >= n_cal:
                 samples = np.stack(self._su_samples)
@@ -448,4 +462,4 @@ class Tracker:
                            points=pts,
                            vertices=verts, landmarks=lms, error=float(err),
                            n_iters=int(n_iters),
-                           converged=bool(err <= self.model.error_threshold), ms=ms)
+                           converged=bool(err <= self.error_threshold), ms=ms)
