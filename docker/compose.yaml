@@ -132,6 +132,8 @@ services:
       - /out/demo.fba
       - --jsonl
       - /out/demo.jsonl
+      - --max-frames
+      - ${FACETRACK_DEMO_MAX_FRAMES:-1000000}
     volumes:
       - *data-volume
       - demo-out:/out

@@ -297,7 +297,7 @@ def test_image_holds_no_research_data():
         proc.stdout.close()
         assert proc.wait() == 0
     finally:
-        _run(["docker", "rm", "-f", cid], check=False)
+        _run(["docker", "rm", "-f", "-v", cid], check=False)
     assert n_files > 1000
     assert not found, f"research data or models in the image: {found[:10]}"
 
@@ -390,6 +390,18 @@ def test_sigterm_closes_sessions_gracefully_and_client_resumes(stack: Stack):
     _record(sigterm_test={"stop_s": round(stop_s, 2), "exit_code": code, "summary": summary})
 
 
+def test_demo_client_service(stack: Stack):
+    """The optional `client` service streams the clip through nginx by its service name."""
+    env = dict(stack.env, FACETRACK_DEMO_MAX_FRAMES="100")
+    r = _run(
+        ["docker-compose", "-p", PROJECT, "-f", str(COMPOSE_FILE),
+         "--profile", "demo", "run", "--rm", "-T", "client"],
+        env=env, timeout=300,
+    )  # fmt: skip
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["frames"] == 100 and summary["errors"] == 0, summary
+
+
 def test_scale_up_behind_nginx(stack: Stack):
     stack.compose("up", "-d", "--no-recreate", "--scale", f"app={N_REPLICAS + 1}")
     replicas = stack.containers("app")
@@ -443,7 +455,7 @@ def test_cold_start_to_ready(stack: Stack):
             times.append(round(t_ready, 2))
             from_start.append(round(since_start, 2))
         finally:
-            _run(["docker", "rm", "-f", cid], check=False)
+            _run(["docker", "rm", "-f", "-v", cid], check=False)
     _record(
         cold_start_run_to_ready_s=times,
         cold_start_run_to_ready_median_s=sorted(times)[1],
