@@ -251,8 +251,10 @@ def train_cascade(
         for j, s in enumerate(samples):
             frame = None if options.reframe else s.frame
             x[j], fr = extract(greys[s.img], lgeom, spec, s.theta, frame)
-            if not options.reframe:
-                s.frame = fr
+            if not options.reframe and s.frame is None:
+                # kept for the later stages as float16: a quarter of the memory (the
+                # descriptors are normalised, so 1e-3 relative precision is plenty)
+                s.frame = (fr[0].astype(np.float16), fr[1])
             if progress and j % 2000 == 0:
                 progress(f"stage {k + 1}/{options.n_stages}: features {j}/{len(samples)}")
         cur = np.stack([s.theta for s in samples])
