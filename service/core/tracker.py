@@ -402,7 +402,7 @@ class Tracker:
 
             # the finder's cascade works on a reduced frame; look harder: full resolution,
             # upright and tilted
-            fine = DetectorOptions(cascade_max_side=max(image.shape[:2]))
+            fine = DetectorOptions(cascade_max_side=max(48, *image.shape[:2]))
             boxes = (detect_cascade(image, fine)
                      or detect_cascade_rotated(image, options=fine))[: self.options.max_candidates]
         cands = [] if current is None else [current]

@@ -114,6 +114,8 @@ def test_nginx_conf_is_websocket_aware():
 
 @pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose not installed")
 def test_compose_config_valid():
+    # the build context folder is made by build_local.sh (git-ignored); compose checks it exists
+    (DOCKER / "context").mkdir(exist_ok=True)
     r = subprocess.run(
         ["docker-compose", "-f", str(DOCKER / "compose.yaml"), "config", "--quiet"],
         capture_output=True,
