@@ -8,10 +8,10 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from ..core.candide import load_wfm
+from ..core.video import read_frames
 from ..settings import candide_path
 from .fapfile import FapFrame, FapSequence, read_fap, read_jsonl, write_fap, write_jsonl
 from .faps import Fap
@@ -171,27 +171,13 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     return 0
 
 
-def _video_frames(path: Path) -> Iterator[np.ndarray]:
-    cap = cv2.VideoCapture(str(path))
-    if not cap.isOpened():
-        raise OSError(f"cannot open video {path}")
-    try:
-        while True:
-            ok, img = cap.read()
-            if not ok:
-                return
-            yield img
-    finally:
-        cap.release()
-
-
 def _cmd_render(args: argparse.Namespace) -> int:
     frames, rate = load_frames(args.input)
     if args.max_frames is not None:
         frames = frames[: args.max_frames]
     player = FapPlayer(load_wfm(candide_path()))
     size = (args.size, args.size)
-    originals = _video_frames(args.video) if args.video is not None else None
+    originals = read_frames(args.video) if args.video is not None else None
 
     def images() -> Iterator[np.ndarray]:
         held = {}
