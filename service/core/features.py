@@ -181,9 +181,9 @@ def orientation_maps(frame: NDArray[np.float32], spec: FrameSpec) -> NDArray[np.
     mag, ang = cv2.cartToPolar(gx, gy)
     nb = spec.n_bins
     pos = (ang * np.float32(nb / (2 * np.pi))).ravel()
-    b0 = pos.astype(np.int64)
+    b0 = pos.astype(np.intp)
     frac = pos - b0
-    b0 %= nb
+    b0[b0 == nb] = 0  # an angle of exactly 2 pi
     b1 = b0 + 1
     b1[b1 == nb] = 0
     m = mag.ravel()
@@ -194,20 +194,25 @@ def orientation_maps(frame: NDArray[np.float32], spec: FrameSpec) -> NDArray[np.
         np.concatenate([cells + b0, cells + b1]),
         weights=np.concatenate([m - w1, w1]),
         minlength=half * half * nb,
-    ).reshape(half, half, nb)
+    ).astype(np.float32).reshape(half, half, nb)
     k = spec.cell // 2
     g = half - k + 1
-    cell = np.zeros((g, g, nb))
+    cell = pooled[0:g, 0:g].copy()
     for dy in range(k):
         for dx in range(k):
-            cell += pooled[dy : dy + g, dx : dx + g]
+            if dy or dx:
+                cell += pooled[dy : dy + g, dx : dx + g]
     # stack each grid node with its right, lower and lower-right neighbours, so one gather
     # fetches the four corners of a bilinear interpolation
-    out = np.zeros((g, g, 4, nb), np.float32)
+    out = np.empty((g, g, 4, nb), np.float32)
     out[:, :, 0] = cell
     out[:, :-1, 1] = cell[:, 1:]
+    out[:, -1, 1] = 0
     out[:-1, :, 2] = cell[1:, :]
+    out[-1, :, 2] = 0
     out[:-1, :-1, 3] = cell[1:, 1:]
+    out[-1, :, 3] = 0
+    out[:, -1, 3] = 0
     return out
 
 
