@@ -168,13 +168,19 @@ class AamModel:
     su: NDArray[np.float64]
     info: dict = field(default_factory=dict)
 
+    def prepare(self, image: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        """The image in this model's colour (grey or BGR); convert once per frame."""
+        if self.colour == "grey":
+            return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image
+
     def texture(self, image: NDArray[np.uint8], geom: FaceGeometry,
-                theta: NDArray[np.float64]) -> NDArray[np.float32]:
-        """Normalised shape-free texture ``j`` of the image under ``theta``."""
-        img = image if self.colour == "rgb" or image.ndim == 2 else cv2.cvtColor(
-            image, cv2.COLOR_BGR2GRAY)
-        if self.colour == "rgb" and img.ndim == 2:
-            img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+                theta: NDArray[np.float64], *, prepared: bool = False) -> NDArray[np.float32]:
+        """Normalised shape-free texture ``j`` of the image under ``theta``.
+
+        ``prepared`` says the image already went through :meth:`prepare`.
+        """
+        img = image if prepared else self.prepare(image)
         return normalise(warp_fast(img, self.table, geom.project(theta)))
 
     def residual(self, j: NDArray[np.float32]) -> NDArray[np.float32]:
@@ -208,7 +214,8 @@ def search(
     import time
 
     th = theta0.copy()
-    r = aam.residual(aam.texture(image, geom, th))
+    image = aam.prepare(image)
+    r = aam.residual(aam.texture(image, geom, th, prepared=True))
     e = float(r @ r)
     n_it = 0
     t_upd = 0.0
@@ -221,7 +228,7 @@ def search(
             cand = _delta(th, k * dp)
             if au_lo is not None and au_hi is not None:
                 cand[AU] = np.clip(cand[AU], au_lo, au_hi)
-            r2 = aam.residual(aam.texture(image, geom, cand))
+            r2 = aam.residual(aam.texture(image, geom, cand, prepared=True))
             e2 = float(r2 @ r2)
             if e2 < e:
                 th, r, e = cand, r2, e2
@@ -287,12 +294,14 @@ def train_aam(
         g = np.zeros((len(mean), len(SEARCH_PARAMS)))
         for k, i in enumerate(idx):
             th = theta_of(crops[i])
-            r0 = model.residual(model.texture(crops[i].image, geom, th))
+            img = model.prepare(crops[i].image)
+            r0 = model.residual(model.texture(img, geom, th, prepared=True))
             for pj in range(len(SEARCH_PARAMS)):
                 for d in steps:
                     dp = np.zeros(len(SEARCH_PARAMS))
                     dp[pj] = d
-                    r = model.residual(model.texture(crops[i].image, geom, _delta(th, dp)))
+                    r = model.residual(
+                        model.texture(img, geom, _delta(th, dp), prepared=True))
                     g[:, pj] += (r - r0) / d
             if (k + 1) % 100 == 0:
                 say(f"paper model ({colour}): G from {k + 1}/{len(idx)} adaptations")

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from .face import AU, N_POSE, SU
+from .face import AU, N_POSE, SU, project_points
 from .model import ActiveModel
 from .sdm import run_cascade
 from .types import Box, Pose, TrackResult, TrackStatus
@@ -452,8 +452,6 @@ class Tracker:
                 n_iters: int, ms: float) -> TrackResult:
         g = self.model.geom
         verts = g.vertices(th[SU], th[AU])
-        from .face import project_points
-
         pts = project_points(verts, th[:N_POSE])
         head = self.model.heads.get("ibug68")
         lms = head.points(g, th) if head is not None else np.zeros((0, 2))
