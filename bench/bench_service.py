@@ -1,11 +1,13 @@
 """Load benchmark of the tracking service on loopback.
 
-Starts ``facetrack serve`` (2 workers by default) on a free port, then for each N runs N
+Starts ``facetrack serve`` on a free port (as deployed: one uvicorn worker feeding one compute
+process per CPU; ``--compute thread`` runs two uvicorn workers with a tracking thread each
+instead), then for each N runs N
 concurrent live-mode sessions, each sending the real clip resized to 640x480 as JPEG at
 25 fps for ``--seconds``; reports frames per second served, client round-trip latency
 percentiles (send → reply), the server's own latency and the drops. In the same run it times
-the bare single-process ``TrackingSession`` (decode + track + FAPs + FBA) on the same JPEGs,
-so the service's throughput is given as a ratio.
+the service's own per-frame function (``track_frame``: decode + track + FAPs + FBA) bare in one
+process on the same JPEGs, so the service's throughput is given as a ratio.
 
     .venv/bin/python bench/bench_service.py --sessions 1 4 8 16 --seconds 8
 """
@@ -47,22 +49,28 @@ def load_jpegs(n: int, size=(640, 480)) -> list[bytes]:
 
 
 def bare_fps(jpegs: list[bytes]) -> float:
+    """Frames per second of the service's own per-frame function, in this process alone."""
     from service.core.model import ensure_model
     from service.session import SessionOptions, TrackingSession
-    from service.web.frames import FrameSpec, decode_payload
+    from service.web.compute import Frame, track_frame
+    from service.web.frames import FrameSpec
     from service.web.protocol import FrameEncoding
 
     model = ensure_model()
     spec = FrameSpec(FrameEncoding.JPEG, None, None, 1 << 24)
     s = TrackingSession(model, SessionOptions(fps=25))
     s.header()
+
+    def one(i: int, j: bytes) -> None:
+        track_frame(s, spec, Frame(i, 0, i * 40, j, time.perf_counter()))
+
     for i, j in enumerate(jpegs[:10]):  # warm up
-        s.track(decode_payload(spec, j), i * 40)
+        one(i, j)
     t0 = time.perf_counter()
     n = 0
     while time.perf_counter() - t0 < 5.0:
         for j in jpegs:
-            s.track(decode_payload(spec, j), (n + 10) * 40)
+            one(n + 10, j)
             n += 1
     return n / (time.perf_counter() - t0)
 
@@ -76,7 +84,8 @@ def loop_lateness(jpegs: list[bytes]) -> np.ndarray:
 
     from service.core.model import ensure_model
     from service.session import SessionOptions, TrackingSession
-    from service.web.frames import FrameSpec, decode_payload
+    from service.web.compute import Frame, track_frame
+    from service.web.frames import FrameSpec
     from service.web.protocol import FrameEncoding
 
     model = ensure_model()
@@ -88,7 +97,7 @@ def loop_lateness(jpegs: list[bytes]) -> np.ndarray:
         s.header()
         i = 0
         while not stop.is_set():
-            s.track(decode_payload(spec, jpegs[i % len(jpegs)]), i * 40)
+            track_frame(s, spec, Frame(i, 0, i * 40, jpegs[i % len(jpegs)], 0.0))
             i += 1
 
     async def probe() -> list[float]:
@@ -106,6 +115,27 @@ def loop_lateness(jpegs: list[bytes]) -> np.ndarray:
     stop.set()
     th.join()
     return np.percentile(late, [50, 95, 99])
+
+
+def tree_cpu_seconds(root: int) -> float:
+    """User + system CPU seconds of process ``root`` and all its descendants (Linux /proc)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    stats: dict[int, tuple[int, float]] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        # after the command: state ppid ... utime(12) stime(13) (0-based from state)
+        stats[int(d.name)] = (int(fields[1]), (int(fields[11]) + int(fields[12])) / tick)
+    total, todo = 0.0, [root]
+    while todo:
+        pid = todo.pop()
+        total += stats.get(pid, (0, 0.0))[1]
+        todo.extend(c for c, (pp, _) in stats.items() if pp == pid)
+    return total
 
 
 def start_server(workers: int, compute: str) -> tuple[subprocess.Popen, int]:
@@ -171,12 +201,13 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sessions", type=int, nargs="+", default=[1, 4, 8, 16])
     ap.add_argument("--seconds", type=float, default=8.0)
-    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--workers", type=int, default=None,
+                    help="uvicorn workers (default: 1 for process compute, 2 for thread)")
     ap.add_argument(
         "--compute",
         nargs="+",
-        default=["thread"],
-        choices=["thread", "process"],
+        default=["process"],
+        choices=["process", "thread"],
         help="session hosts to compare (FACETRACK_COMPUTE), one server each",
     )
     args = ap.parse_args()
@@ -192,37 +223,43 @@ def main() -> int:
         f"{late[0]:.2f} / {late[1]:.2f} / {late[2]:.2f} ms"
     )
     for compute in args.compute:
-        proc, port = start_server(args.workers, compute)
+        workers = args.workers or (1 if compute == "process" else 2)
+        proc, port = start_server(workers, compute)
         url = f"ws://127.0.0.1:{port}/v1/track"
         rows = []
         try:
             for n in args.sessions:
+                cpu0, own0 = tree_cpu_seconds(proc.pid), time.process_time()
                 r = asyncio.run(load(url, jpegs, n, args.seconds))
+                srv_cpu = (tree_cpu_seconds(proc.pid) - cpu0) / r["wall"]
+                cli_cpu = (time.process_time() - own0) / r["wall"]
                 rtt = np.array(r["rtt"]) if r["rtt"] else np.zeros(1)
                 srv = np.array(r["srv"]) if r["srv"] else np.zeros(1)
                 trk = np.array(r["track"]) if r["track"] else np.zeros(1)
                 fps = r["done"] / args.seconds
                 pct = np.percentile(rtt, [50, 95, 99])
                 s95, t50 = np.percentile(srv, 95), np.median(trk)
-                rows.append((n, n * 25, fps, fps / bare, *pct, s95, t50, r["dropped"], r["sent"]))
+                rows.append((n, n * 25, fps, fps / bare, *pct, s95, t50, r["dropped"], r["sent"],
+                             srv_cpu, cli_cpu))
                 print(f"{compute} N={n:3d} done", flush=True)
         finally:
             proc.terminate()
             proc.wait(20)
         print()
         print(
-            f"compute={compute}  workers={args.workers}  seconds={args.seconds:g}  "
+            f"compute={compute}  workers={workers}  seconds={args.seconds:g}  "
             f"bare={bare:.1f} fps  load average now {os.getloadavg()[0]:.2f}"
         )
         print(
             "| N | offered fps | served fps | served / bare | RTT p50 ms | p95 | p99 "
-            "| server latency p95 ms | server track p50 ms | dropped / sent |"
+            "| server latency p95 ms | server track p50 ms | dropped / sent "
+            "| server CPU (cores) | client CPU (cores) |"
         )
-        print("|---|---|---|---|---|---|---|---|---|---|")
-        for n, off, fps, ratio, p50, p95, p99, s95, t50, dr, sent in rows:
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+        for n, off, fps, ratio, p50, p95, p99, s95, t50, dr, sent, sc, cc in rows:
             print(
                 f"| {n} | {off} | {fps:.1f} | {ratio:.2f} | {p50:.1f} | {p95:.1f} | {p99:.1f} "
-                f"| {s95:.1f} | {t50:.1f} | {dr} / {sent} |"
+                f"| {s95:.1f} | {t50:.1f} | {dr} / {sent} | {sc:.2f} | {cc:.2f} |"
             )
         print()
     return 0

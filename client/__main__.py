@@ -56,6 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--calibration", type=Path, help="start from a saved calibration (JSON)")
     s.add_argument("--save-calibration", type=Path, help="save the calibration (JSON)")
     s.add_argument("--reconnects", type=int, default=5, help="reconnection tries per drop")
+    s.add_argument("--compress", action="store_true",
+                   help="offer permessage-deflate (raw frames over a slow link; costs CPU)")
     s.add_argument("--quiet", action="store_true", help="no live progress line")
     s.set_defaults(func=_cmd_stream)
 
@@ -96,6 +98,7 @@ def _cmd_stream(args: argparse.Namespace) -> int:
             api_key=args.api_key,
             calibration=calibration,
             max_reconnects=args.reconnects,
+            compress=args.compress,
             progress=None if args.quiet else _stderr,
             keep_replies=False,
         )

@@ -121,6 +121,12 @@ class TrackClient:
         Reconnection attempts per drop (0: none).
     reconnect_delay_s : float
         First delay between attempts (doubles up to 2 s).
+    open_timeout_s : float
+        Connect + handshake limit.
+    compress : bool
+        Offer permessage-deflate. Off by default: JPEG/PNG frames do not compress, and
+        deflating every frame costs more CPU (about 1.6 ms per 640x480 JPEG) than the service
+        spends tracking it. Worth it only for raw frames over a slow link.
     """
 
     def __init__(
@@ -139,6 +145,7 @@ class TrackClient:
         max_reconnects: int = 5,
         reconnect_delay_s: float = 0.2,
         open_timeout_s: float = 10.0,
+        compress: bool = False,
     ) -> None:
         self.url = url
         self.hello = Hello(
@@ -155,6 +162,7 @@ class TrackClient:
         self.max_reconnects = max_reconnects
         self.reconnect_delay_s = reconnect_delay_s
         self.open_timeout_s = open_timeout_s
+        self.compress = compress
         self.stats = ClientStats()
         self.ready: Ready | None = None
         self.calibration: dict[str, Any] | None = self.hello.calibration
@@ -306,6 +314,7 @@ class TrackClient:
             max_size=64 * 1024 * 1024,
             max_queue=64,
             ping_interval=None,
+            compression="deflate" if self.compress else None,
         )
         try:
             await ws.send(hello.model_dump_json(by_alias=True, exclude_none=True))

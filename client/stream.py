@@ -75,6 +75,7 @@ async def stream_source(
     calibration: Mapping[str, Any] | None = None,
     max_reconnects: int = 5,
     window: int = 8,
+    compress: bool = False,
     progress: Callable[[str], None] | None = None,
     keep_replies: bool = True,
 ) -> StreamSummary:
@@ -92,6 +93,8 @@ async def stream_source(
         How frames travel (``jpeg``, ``png``, ``grey``, ``bgr``).
     fba_path, fap_path, jsonl_path : Path, optional
         Files to write: the FBA stream, the ASCII ``.fap`` and one JSON line per reply.
+    outputs, fba, api_key, calibration, max_reconnects, window, compress
+        As for :class:`~client.api.TrackClient`.
     progress : callable, optional
         Called with a status line about twice a second.
     keep_replies : bool
@@ -122,6 +125,7 @@ async def stream_source(
             fba_file=fba_file,
             max_reconnects=max_reconnects,
             window=window,
+            compress=compress,
         ) as client:
             summary.stats = client.stats
 

@@ -52,6 +52,7 @@ ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     MPLCONFIGDIR=/tmp/matplotlib \
+    NUMBA_CACHE_DIR=/tmp/numba-cache \
     FACETRACK_DATA_DIR=/data \
     FACETRACK_MODEL_DIR=/models
 VOLUME ["/models"]

@@ -154,6 +154,11 @@ class TrackingSession:
         self._tracker.reset()
         self._status = None
 
+    @property
+    def wants_colour(self) -> bool:
+        """Whether the next frame should be decoded in colour (see ``Tracker.wants_colour``)."""
+        return self._tracker.wants_colour
+
     def calibration(self) -> dict[str, Any] | None:
         """Return the person calibration (JSON-ready), or ``None`` while there is none."""
         return self._tracker.calibration()

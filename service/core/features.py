@@ -1,5 +1,10 @@
 """Gradient-orientation descriptors sampled around projected CANDIDE-3 vertices.
 
+The two per-pixel loops (orientation binning and pooling, descriptor sampling) are compiled
+with numba (``cache=True``: compiled once per machine into ``__pycache__``, or into
+``NUMBA_CACHE_DIR`` where the package directory is read-only); :func:`warm_up` compiles or
+loads them ahead of the first frame.
+
 A face frame is a similarity-normalised grey patch (``FrameSpec``) cut from the image
 around the current pose. In it, signed gradient orientations are soft-binned into
 ``n_bins`` magnitude-weighted maps, pooled over ``cell`` x ``cell`` boxes, and read as a
@@ -13,9 +18,17 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
-__all__ = ["FrameSpec", "face_frame", "orientation_maps", "sample_descriptors", "frame_transform"]
+__all__ = [
+    "FrameSpec",
+    "face_frame",
+    "frame_transform",
+    "orientation_maps",
+    "sample_descriptors",
+    "warm_up",
+]
 
 
 @dataclass(frozen=True)
@@ -148,72 +161,57 @@ def _frame_linear(spec: FrameSpec, rz: float, k: float) -> NDArray[np.float64]:
     return np.array([[c, -s], [s, c]]) * k
 
 
-def _cell_index(size: int, n_bins: int) -> NDArray[np.int64]:
-    """Index of each frame pixel's 2x2 block, times ``n_bins`` (cached per geometry)."""
-    key = (size, n_bins)
-    if key not in _CELL_INDEX:
-        yy, xx = np.mgrid[0:size, 0:size]
-        idx = ((yy // 2) * (size // 2) + (xx // 2)).ravel().astype(np.int64) * n_bins
-        idx.setflags(write=False)
-        _CELL_INDEX[key] = idx
-    return _CELL_INDEX[key]
-
-
-_CELL_INDEX: dict[tuple[int, int], NDArray[np.int64]] = {}
-
-
 def orientation_maps(frame: NDArray[np.float32], spec: FrameSpec) -> NDArray[np.float32]:
     """Cell-pooled, soft-binned signed gradient-orientation maps on a stride-2 grid.
 
     Gradient magnitudes are soft-binned by orientation into ``n_bins`` bins and summed over
-    2x2 pixel blocks (one ``bincount``), then over ``cell/2`` x ``cell/2`` blocks.
+    2x2 pixel blocks, then over ``cell/2`` x ``cell/2`` blocks (one compiled pass after
+    OpenCV's gradients).
 
     Returns
     -------
-    maps : ndarray of shape (G, G, 4, n_bins), float32
-        ``maps[i, j, 0, b]``: orientation ``b`` summed over the ``cell`` x ``cell`` box whose
+    maps : ndarray of shape (G, G, n_bins), float32
+        ``maps[i, j, b]``: orientation ``b`` summed over the ``cell`` x ``cell`` box whose
         centre is frame pixel ``(2 j + cell/2 - 0.5, 2 i + cell/2 - 0.5)``;
-        ``G = size/2 - cell/2 + 1``. Corners 1-3 repeat the nodes ``(i, j+1)``,
-        ``(i+1, j)`` and ``(i+1, j+1)`` (zero past the edge).
+        ``G = size/2 - cell/2 + 1``.
     """
     gx = cv2.Sobel(frame, cv2.CV_32F, 1, 0, ksize=1)
     gy = cv2.Sobel(frame, cv2.CV_32F, 0, 1, ksize=1)
     mag, ang = cv2.cartToPolar(gx, gy)
-    nb = spec.n_bins
-    pos = (ang * np.float32(nb / (2 * np.pi))).ravel()
-    b0 = pos.astype(np.intp)
-    frac = pos - b0
-    b0[b0 == nb] = 0  # an angle of exactly 2 pi
-    b1 = b0 + 1
-    b1[b1 == nb] = 0
-    m = mag.ravel()
-    w1 = m * frac
-    cells = _cell_index(frame.shape[0], nb)
-    half = frame.shape[0] // 2
-    pooled = np.bincount(
-        np.concatenate([cells + b0, cells + b1]),
-        weights=np.concatenate([m - w1, w1]),
-        minlength=half * half * nb,
-    ).astype(np.float32).reshape(half, half, nb)
-    k = spec.cell // 2
+    return _pool_orientations(mag, ang, spec.n_bins, spec.cell // 2)
+
+
+@njit(cache=True, nogil=True)
+def _pool_orientations(
+    mag: NDArray[np.float32], ang: NDArray[np.float32], nb: int, k: int
+) -> NDArray[np.float32]:
+    h, w = mag.shape
+    half = h // 2
+    scale = np.float32(nb / (2 * np.pi))
+    pooled = np.zeros((half, w // 2, nb), np.float64)
+    for y in range(2 * half):
+        for x in range(2 * (w // 2)):
+            pos = ang[y, x] * scale  # float32, as the bins were trained
+            b0 = int(pos)
+            frac = np.float64(pos) - b0
+            if b0 >= nb:  # an angle of exactly 2 pi
+                b0 = 0
+            b1 = b0 + 1
+            if b1 >= nb:
+                b1 = 0
+            m = np.float64(mag[y, x])
+            w1 = m * frac
+            pooled[y >> 1, x >> 1, b0] += m - w1
+            pooled[y >> 1, x >> 1, b1] += w1
     g = half - k + 1
-    cell = pooled[0:g, 0:g].copy()
-    for dy in range(k):
-        for dx in range(k):
-            if dy or dx:
-                cell += pooled[dy : dy + g, dx : dx + g]
-    # stack each grid node with its right, lower and lower-right neighbours, so one gather
-    # fetches the four corners of a bilinear interpolation
-    out = np.empty((g, g, 4, nb), np.float32)
-    out[:, :, 0] = cell
-    out[:, :-1, 1] = cell[:, 1:]
-    out[:, -1, 1] = 0
-    out[:-1, :, 2] = cell[1:, :]
-    out[-1, :, 2] = 0
-    out[:-1, :-1, 3] = cell[1:, 1:]
-    out[-1, :, 3] = 0
-    out[:, -1, 3] = 0
-    return out
+    cell = np.zeros((g, g, nb), np.float32)
+    for i in range(g):
+        for j in range(g):
+            for dy in range(k):
+                for dx in range(k):
+                    for b in range(nb):
+                        cell[i, j, b] += np.float32(pooled[i + dy, j + dx, b])
+    return cell
 
 
 def sample_descriptors(
@@ -223,7 +221,7 @@ def sample_descriptors(
 
     Parameters
     ----------
-    maps : ndarray of shape (G, G, 4, n_bins), float32
+    maps : ndarray of shape (G, G, n_bins), float32 (or float16)
         From :func:`orientation_maps`.
     spec : FrameSpec
     points : ndarray of shape (K, 2), float64
@@ -233,37 +231,71 @@ def sample_descriptors(
     -------
     desc : ndarray of shape (K, desc_len), float32
     """
+    m = maps if maps.dtype == np.float32 else maps.astype(np.float32)
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    return _sample(np.ascontiguousarray(m), pts, spec.cell_offsets_first, spec.cell, spec.grid,
+                   np.float32(spec.clip))
+
+
+@njit(cache=True, nogil=True)
+def _sample(
+    maps: NDArray[np.float32],
+    points: NDArray[np.float64],
+    first_offset: float,
+    cell: int,
+    grid: int,
+    clip: np.float32,
+) -> NDArray[np.float32]:
     g = maps.shape[0]
-    cells = _cell_grid(spec, g)
-    # landmark -> stride-2 grid coordinate of its first cell; cells sit at whole-grid steps
-    first = (points + spec.cell_offsets_first) * 0.5 - (spec.cell / 2 - 0.5) * 0.5
-    span = (spec.grid - 1) * (spec.cell // 2)
-    np.clip(first, 0, g - 1.001 - span, out=first)
-    i = first.astype(np.int32)
-    f = (first - i).astype(np.float32)
-    base = i[:, 1] * g + i[:, 0]
-    idx = (base[:, None] + cells[None, :]).ravel()  # (K * grid*grid,)
-    corners = maps.reshape(g * g, 4, -1)[idx]  # (K*cells, 4, n_bins)
-    fx, fy = f[:, 0], f[:, 1]
-    wts = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)
-    wts = np.repeat(wts, cells.size, axis=0)  # (K*cells, 4)
-    d = np.einsum("nkb,nk->nb", corners, wts).reshape(points.shape[0], spec.desc_len)
-    n = np.sqrt(np.einsum("ij,ij->i", d, d))[:, None] + np.float32(1e-6)
-    d = np.minimum(d / n, np.float32(spec.clip))
-    n = np.sqrt(np.einsum("ij,ij->i", d, d))[:, None] + np.float32(1e-6)
-    return d / n
+    nb = maps.shape[2]
+    step = cell // 2
+    span = (grid - 1) * step
+    hi = g - 1.001 - span
+    n_pts = points.shape[0]
+    out = np.empty((n_pts, grid * grid * nb), np.float32)
+    one = np.float32(1.0)
+    eps = np.float32(1e-6)
+    for p in range(n_pts):
+        # landmark -> stride-2 grid coordinate of its first cell; cells sit at whole steps
+        fx64 = (points[p, 0] + first_offset) * 0.5 - (cell / 2 - 0.5) * 0.5
+        fy64 = (points[p, 1] + first_offset) * 0.5 - (cell / 2 - 0.5) * 0.5
+        fx64 = min(max(fx64, 0.0), hi)
+        fy64 = min(max(fy64, 0.0), hi)
+        ix = int(fx64)
+        iy = int(fy64)
+        fx = np.float32(fx64 - ix)
+        fy = np.float32(fy64 - iy)
+        w0 = (one - fx) * (one - fy)
+        w1 = fx * (one - fy)
+        w2 = (one - fx) * fy
+        w3 = fx * fy
+        o = 0
+        for cy in range(grid):
+            for cx in range(grid):
+                yy = iy + cy * step
+                xx = ix + cx * step
+                for b in range(nb):  # the bilinear interpolation of the four nodes
+                    out[p, o] = (maps[yy, xx, b] * w0 + maps[yy, xx + 1, b] * w1
+                                 + maps[yy + 1, xx, b] * w2 + maps[yy + 1, xx + 1, b] * w3)
+                    o += 1
+        # L2 normalise, clip, renormalise (SIFT)
+        ss = np.float32(0.0)
+        for o in range(out.shape[1]):
+            ss += out[p, o] * out[p, o]
+        n = np.float32(np.sqrt(ss)) + eps
+        ss = np.float32(0.0)
+        for o in range(out.shape[1]):
+            v = min(out[p, o] / n, clip)
+            out[p, o] = v
+            ss += v * v
+        n = np.float32(np.sqrt(ss)) + eps
+        for o in range(out.shape[1]):
+            out[p, o] = out[p, o] / n
+    return out
 
 
-_CELL_GRID: dict[tuple, NDArray[np.int64]] = {}
-
-
-def _cell_grid(spec: FrameSpec, g: int) -> NDArray[np.int64]:
-    """Flat grid offsets of a descriptor's cells from its first cell (cached)."""
-    key = (spec.grid, spec.cell, g)
-    if key not in _CELL_GRID:
-        step = spec.cell // 2
-        yy, xx = np.mgrid[0 : spec.grid, 0 : spec.grid] * step
-        arr = (yy * g + xx).ravel().astype(np.int64)
-        arr.setflags(write=False)
-        _CELL_GRID[key] = arr
-    return _CELL_GRID[key]
+def warm_up(spec: FrameSpec | None = None) -> None:
+    """Compile (first run on a machine, about 3 s) or load the cached kernels now."""
+    spec = spec or FrameSpec()
+    maps = orientation_maps(np.zeros((spec.size, spec.size), np.float32), spec)
+    sample_descriptors(maps, spec, np.full((1, 2), spec.size / 2.0))

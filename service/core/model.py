@@ -24,7 +24,7 @@ from .adaptations import Adaptation, fit_dataset, make_crops, mean_shape, mirror
 from .annotations import IBUG68, IMM58
 from .candide import load_wfm
 from .face import AU, N_AU, SU, FaceGeometry
-from .features import FrameSpec
+from .features import FrameSpec, warm_up
 from .sdm import SdmOptions, SdmStage, fit_ridge, perturb_start, to_grey, train_cascade
 
 __all__ = [
@@ -449,6 +449,7 @@ def load_model(path: Path, *, with_skin: bool = True) -> ActiveModel:
 
     heads = {n: MarkupHead(n, a[f"head_{n}_anchors"], a[f"head_{n}_offsets"])
              for n in header.get("heads", [])}
+    warm_up()  # compile (or load the cached) feature kernels now, not on the first frame
     return ActiveModel(
         geom=geom,
         spec=FrameSpec(**header["spec"]),

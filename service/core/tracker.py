@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -238,6 +239,20 @@ class Tracker:
             return None
         return self.model.geom.vertices(self._su, self._au0)
 
+    @property
+    def wants_colour(self) -> bool:
+        """Whether the next frame should be given in colour (BGR) rather than grey.
+
+        Following a face needs only grey; finding one (the skin-colour detector) and the
+        paper mode's RGB texture need colour. A caller that decodes frames itself (the
+        service decodes JPEG straight to grey, about half the cost) asks this before each
+        frame. A grey frame is always accepted: if the face is lost on it, the search that
+        frame uses the cascade alone.
+        """
+        if self.options.mode == "paper" and self.options.colour == "rgb":
+            return True
+        return self._theta is None or self._bad + 1 >= self.options.max_bad_frames
+
     def calibration(self) -> dict | None:
         """The person's calibration as JSON, once fitted (None before)."""
         return None if self._calibration is None else self._calibration.to_json()
@@ -394,7 +409,8 @@ class Tracker:
         from .detect import box_iou
 
         assert self.finder is not None
-        boxes = self.finder(image, ts)[: self.options.max_candidates]
+        bgr = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+        boxes = self.finder(bgr, ts)[: self.options.max_candidates]
         self._n_searches += 1
         if not boxes and self.options.rotated_search_every and (
                 self._n_searches % self.options.rotated_search_every == 1):

@@ -215,23 +215,82 @@ def faps_from_model(
     n1 = np.asarray(animated_vertices, dtype=np.float64)
     if n0.shape != n1.shape or n0.ndim != 2 or n0.shape[1] != 3:
         raise ValueError(f"vertex arrays must both be (N, 3), got {n0.shape} and {n1.shape}")
-    angles = {Fap.HEAD_PITCH: rx, Fap.HEAD_YAW: ry, Fap.HEAD_ROLL: rz}
-    out: dict[Fap, int] = {}
-    for key in faps:
-        f = Fap(int(key))
+    plan = _fap_plan(fm, tuple(int(f) for f in faps))
+    if plan.n_vertices > n0.shape[0]:
+        raise ValueError(f"the feature points need {plan.n_vertices} vertices, got {n0.shape[0]}")
+    # displacement of every feature point along its FAP's axis, one gather + one mean
+    d = n1 - n0
+    disp = (d[plan.vertex_idx, plan.axis_idx] * plan.weights).sum(axis=1)
+    unit = np.array([fapu.of(u) for u in plan.units]) if plan.units else np.zeros(0)
+    values = np.empty(len(plan.faps))
+    values[plan.translational] = plan.signs * disp / unit
+    values[plan.rotational] = np.array([rx, ry, rz])[plan.angle_idx] / fapu.au
+    if not np.all(np.isfinite(values)):
+        bad = plan.faps[int(np.flatnonzero(~np.isfinite(values))[0])]
+        raise ValueError(f"FAP {int(bad)} is not finite; check the vertices")
+    return dict(zip(plan.faps, np.rint(values).astype(np.int64).tolist(), strict=True))
+
+
+@dataclass(frozen=True)
+class _FapPlan:
+    """Index arrays that measure a fixed list of FAPs on a fixed feature map at once."""
+
+    faps: tuple[Fap, ...]
+    translational: NDArray[np.intp]  # positions in ``faps`` of the translational FAPs
+    rotational: NDArray[np.intp]  # positions of the head rotations
+    angle_idx: NDArray[np.intp]  # 0/1/2 = rx/ry/rz for each rotational FAP
+    vertex_idx: NDArray[np.intp]  # (T, W) vertices of each feature point, padded
+    axis_idx: NDArray[np.intp]  # (T, W) the FAP's axis, broadcast
+    weights: NDArray[np.float64]  # (T, W) 1 / (number of vertices), 0 on the padding
+    signs: NDArray[np.float64]
+    units: tuple[Fapu, ...]
+    n_vertices: int
+
+
+_PLANS: dict[tuple[int, tuple[int, ...]], tuple[FeatureMap, _FapPlan]] = {}
+
+
+def _fap_plan(fm: FeatureMap, faps: tuple[int, ...]) -> _FapPlan:
+    key = (id(fm), faps)
+    hit = _PLANS.get(key)
+    if hit is not None and hit[0] is fm:
+        return hit[1]
+    angles = {Fap.HEAD_PITCH: 0, Fap.HEAD_YAW: 1, Fap.HEAD_ROLL: 2}
+    members = tuple(Fap(f) for f in faps)
+    trans, rot, ang, vidx, axes, signs, units = [], [], [], [], [], [], []
+    for pos, f in enumerate(members):
         info = FAP_INFO[f]
         if f in angles:
-            value = angles[f] / fapu.au
+            rot.append(pos)
+            ang.append(angles[f])
         elif info.axis >= 0 and info.feature_point in fm.points:
-            idx = list(fm.points[info.feature_point])
-            d = (n1[idx].mean(axis=0) - n0[idx].mean(axis=0))[info.axis]
-            value = info.sign * d / fapu.of_fap(f)
+            trans.append(pos)
+            vidx.append(list(fm.points[info.feature_point]))
+            axes.append(info.axis)
+            signs.append(info.sign)
+            assert info.fapu is not None
+            units.append(info.fapu)
         else:
             raise ValueError(f"FAP {int(f)} ({info.name}) cannot be measured on CANDIDE-3")
-        if not np.isfinite(value):
-            raise ValueError(f"FAP {int(f)} is not finite ({value}); check the vertices")
-        out[f] = int(np.rint(value))
-    return out
+    width = max((len(v) for v in vidx), default=1)
+    vi = np.array([v + v[:1] * (width - len(v)) for v in vidx], dtype=np.intp).reshape(-1, width)
+    wt = np.array([[1 / len(v)] * len(v) + [0.0] * (width - len(v)) for v in vidx])
+    plan = _FapPlan(
+        faps=members,
+        translational=np.array(trans, dtype=np.intp),
+        rotational=np.array(rot, dtype=np.intp),
+        angle_idx=np.array(ang, dtype=np.intp),
+        vertex_idx=vi,
+        axis_idx=np.repeat(np.array(axes, dtype=np.intp)[:, None], width, axis=1),
+        weights=wt.reshape(-1, width),
+        signs=np.array(signs, dtype=np.float64),
+        units=tuple(units),
+        n_vertices=int(vi.max()) + 1 if vi.size else 0,
+    )
+    if len(_PLANS) > 64:
+        _PLANS.clear()
+    _PLANS[key] = (fm, plan)
+    return plan
 
 
 def faps_from_track_record(

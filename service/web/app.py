@@ -34,7 +34,7 @@ from starlette.websockets import WebSocketDisconnect
 
 from service.session import SessionFrame, SessionOptions, TrackingSession
 
-from .compute import Frame, ProcessHost, SessionHandle, ThreadHost
+from .compute import ComputeLost, Frame, ProcessHost, SessionHandle, ThreadHost
 from .frames import FrameError, FrameSpec, check_payload, decode_payload
 from .metrics import CONTENT_TYPE_LATEST, Metrics
 from .protocol import (
@@ -57,7 +57,7 @@ from .protocol import (
     UploadProgress,
     unpack_frame,
 )
-from .settings import WebSettings, settings_from_env
+from .settings import WebSettings, compute_processes, settings_from_env
 
 __all__ = ["create_app", "app_factory", "load_service_model"]
 
@@ -122,7 +122,7 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
             )
         host: ThreadHost | ProcessHost
         if settings.compute == "process":
-            host = ProcessHost(settings.model_path)
+            host = ProcessHost(settings.model_path, compute_processes(settings))
             await host.start()
         else:
             host = ThreadHost(loaded, pool)
@@ -282,6 +282,10 @@ class _Connection:
         except _Closed as closed:
             if closed.code is not None:
                 await self._close(closed.code, closed.reason)
+        except ComputeLost as exc:  # the session's compute process died (crash, OOM kill)
+            log.error("session %s: %s", self.session_id, exc)
+            self.metrics.compute_lost.inc()
+            await self._close(CloseCode.INTERNAL_ERROR, "compute process lost; resume the session")
         except Exception:  # a bug: log it, tell the client, keep the server up
             log.exception("session %s failed", self.session_id)
             await self._close(CloseCode.INTERNAL_ERROR, "internal error")

@@ -22,7 +22,13 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
     p.add_argument("--host", help="listen address (FACETRACK_HOST, default 127.0.0.1)")
     p.add_argument("--port", type=int, help="listen port (FACETRACK_PORT, default 8000)")
-    p.add_argument("--workers", type=int, help="worker processes (FACETRACK_WORKERS, default 2)")
+    p.add_argument("--workers", type=int,
+                   help="uvicorn worker processes (FACETRACK_WORKERS, default 1)")
+    p.add_argument("--compute", choices=["process", "thread"],
+                   help="where sessions are tracked (FACETRACK_COMPUTE, default process)")
+    p.add_argument("--compute-processes", type=int,
+                   help="compute processes per worker (FACETRACK_COMPUTE_PROCESSES, "
+                   "default 0 = one per CPU)")
     p.add_argument("--model", help="trained model to serve (FACETRACK_MODEL_PATH)")
     p.add_argument("--log-level", default="info", help="uvicorn log level (default info)")
     p.set_defaults(func=_serve)
@@ -37,6 +43,8 @@ def _serve(args: argparse.Namespace) -> int:
         "host": args.host,
         "port": args.port,
         "workers": args.workers,
+        "compute": args.compute,
+        "compute_processes": args.compute_processes,
         "model_path": args.model,
     }
     for name, value in overrides.items():
@@ -48,10 +56,11 @@ def _serve(args: argparse.Namespace) -> int:
         load_model(settings.model_path)
     else:
         ensure_model(progress=lambda msg: print(f"facetrack serve: {msg}", file=sys.stderr))
-    if settings.workers > 1:
-        # One compute thread per worker process; keep BLAS/OpenMP from oversubscribing cores.
+    if settings.workers > 1 or settings.compute == "process":
+        # One core per compute process (or worker); keep BLAS/OpenMP from oversubscribing.
         for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             os.environ.setdefault(var, "1")
+    if settings.workers > 1:
         if not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
             os.environ["PROMETHEUS_MULTIPROC_DIR"] = tempfile.mkdtemp(prefix="facetrack-prom-")
     uvicorn.run(
@@ -61,6 +70,7 @@ def _serve(args: argparse.Namespace) -> int:
         port=settings.port,
         workers=settings.workers,
         ws_max_size=settings.max_message_bytes,
+        ws_per_message_deflate=settings.ws_deflate,
         log_level=args.log_level,
         timeout_graceful_shutdown=5,
     )

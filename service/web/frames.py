@@ -158,13 +158,24 @@ def check_payload(spec: FrameSpec, data: bytes | memoryview) -> tuple[int, int]:
     return width, height
 
 
-def decode_payload(spec: FrameSpec, data: bytes | memoryview) -> NDArray[np.uint8]:
+def decode_payload(
+    spec: FrameSpec, data: bytes | memoryview, *, colour: bool = True
+) -> NDArray[np.uint8]:
     """Check and decode one payload to an image for the tracker.
+
+    Parameters
+    ----------
+    spec : FrameSpec
+    data : bytes
+    colour : bool
+        True: BGR (a ``GREY`` frame is replicated to three channels). False: whatever is
+        cheapest to hand the tracker while it follows a face: JPEG and PNG are decoded
+        straight to grey (libjpeg skips the colour conversion: about half the decode time),
+        ``GREY`` frames stay grey, ``BGR`` frames stay BGR.
 
     Returns
     -------
-    image : ndarray of shape (H, W, 3), uint8
-        BGR (a ``GREY`` frame is replicated to three channels).
+    image : ndarray of shape (H, W, 3) or (H, W), uint8
 
     Raises
     ------
@@ -173,8 +184,9 @@ def decode_payload(spec: FrameSpec, data: bytes | memoryview) -> NDArray[np.uint
     """
     width, height = check_payload(spec, data)
     buf = np.frombuffer(data, dtype=np.uint8)
-    if spec.encoding is FrameEncoding.GREY:  # the tracker takes BGR (it greys it itself)
-        return np.asarray(cv2.cvtColor(buf.reshape(height, width), cv2.COLOR_GRAY2BGR))
+    if spec.encoding is FrameEncoding.GREY:
+        grey = buf.reshape(height, width)
+        return np.asarray(cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)) if colour else grey
     if spec.encoding is FrameEncoding.BGR:
         return buf.reshape(height, width, 3)
     if spec.encoding is FrameEncoding.JPEG and not bytes(data[-16:]).rstrip(b"\x00").endswith(
@@ -182,7 +194,7 @@ def decode_payload(spec: FrameSpec, data: bytes | memoryview) -> NDArray[np.uint
     ):
         # libjpeg "decodes" a truncated file by padding it with grey; refuse it instead.
         raise FrameError(ErrorCode.UNDECODABLE, "truncated JPEG image (no EOI marker at the end)")
-    image = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    image = cv2.imdecode(buf, cv2.IMREAD_COLOR if colour else cv2.IMREAD_GRAYSCALE)
     if image is None or image.shape[:2] != (height, width):
         raise FrameError(ErrorCode.UNDECODABLE, f"{spec.encoding} image could not be decoded")
     return np.asarray(image, dtype=np.uint8)

@@ -46,6 +46,11 @@ class Metrics:
         self.sessions_refused = Counter(
             "facetrack_sessions_refused", "Sessions closed at the hello.", ["reason"], registry=r
         )
+        self.compute_lost = Counter(
+            "facetrack_sessions_compute_lost",
+            "Sessions ended because their compute process died.",
+            registry=r,
+        )
         self.frames = Counter("facetrack_frames", "Frames processed.", ["mode"], registry=r)
         self.drops = Counter("facetrack_frames_dropped", "Live-mode frames dropped.", registry=r)
         self.frame_errors = Counter(

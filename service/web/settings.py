@@ -6,12 +6,13 @@ test builds :class:`WebSettings` directly and passes it to ``create_app``).
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
-__all__ = ["WebSettings", "settings_from_env"]
+__all__ = ["WebSettings", "available_cpus", "compute_processes", "settings_from_env"]
 
 
 @dataclass(frozen=True)
@@ -40,11 +41,21 @@ class WebSettings:
     send_timeout_s : float
         A reply that cannot be written for this long (the client stopped reading) closes the
         session with 4009.
-    compute : {"thread", "process"}
-        Where a worker runs its sessions: a thread pool in the worker (default) or one spawned
-        compute process per worker (the event loop never waits for the tracker's GIL).
+    ws_deflate : bool
+        Accept permessage-deflate on WebSockets (``1``/``true``). Off by default: frames are
+        JPEG/PNG, replies are small, and deflate costs more CPU per frame than the network
+        saves on the links this service is for.
+    compute : {"process", "thread"}
+        Where a worker runs its sessions: ``process`` (default) spreads them over
+        ``compute_processes`` spawned compute processes, least-loaded first, so the event loop
+        never waits for the tracker's GIL and every core works; ``thread`` runs them in a
+        thread pool inside the worker (one core per worker process).
+    compute_processes : int
+        Compute processes per worker (``process``); 0 (default): the CPUs this process may
+        use (affinity and cgroup CPU quota) divided among the workers.
     compute_threads : int
-        Threads per worker process that run decode + track + encode off the event loop.
+        Threads per worker process that run decode + track + encode off the event loop
+        (``thread``).
     max_upload_bytes : int
         Largest HTTP upload (all files together).
     max_upload_frames : int
@@ -52,7 +63,8 @@ class WebSettings:
     model_path : Path or None
         A trained model to load; ``None``: the default model (built if absent).
     workers : int
-        Worker processes started by ``facetrack serve``.
+        uvicorn worker processes started by ``facetrack serve`` (default 1: one event loop
+        feeding the compute processes; more only with ``thread`` compute).
     host, port : str, int
         Where ``facetrack serve`` listens.
     """
@@ -65,12 +77,14 @@ class WebSettings:
     max_queue: int = 8
     idle_timeout_s: float = 30.0
     send_timeout_s: float = 10.0
-    compute: str = "thread"
+    ws_deflate: bool = False
+    compute: str = "process"
+    compute_processes: int = 0
     compute_threads: int = 1
     max_upload_bytes: int = 512 * 1024 * 1024
     max_upload_frames: int = 100_000
     model_path: Path | None = None
-    workers: int = 2
+    workers: int = 1
     host: str = "127.0.0.1"
     port: int = 8000
 
@@ -87,6 +101,8 @@ class WebSettings:
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"FACETRACK_{name.upper()} must be at least 1")
+        if self.compute_processes < 0:
+            raise ValueError("FACETRACK_COMPUTE_PROCESSES must be 0 (one per CPU) or more")
         for name in ("idle_timeout_s", "send_timeout_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"FACETRACK_{name.upper()} must be positive")
@@ -121,6 +137,11 @@ def settings_from_env(environ: Mapping[str, str] | None = None) -> WebSettings:
                 kwargs[f.name] = frozenset(k.strip() for k in raw.split(",") if k.strip())
             elif f.name == "model_path":
                 kwargs[f.name] = Path(raw)
+            elif f.name == "ws_deflate":
+                low = raw.strip().lower()
+                if low not in ("1", "true", "yes", "on", "0", "false", "no", "off"):
+                    raise ValueError("expected 1/true/yes/on or 0/false/no/off")
+                kwargs[f.name] = low in ("1", "true", "yes", "on")
             elif f.name in ("host", "compute"):
                 kwargs[f.name] = raw
             elif f.name.endswith("_s") or f.name == "max_fps":
@@ -130,3 +151,27 @@ def settings_from_env(environ: Mapping[str, str] | None = None) -> WebSettings:
         except ValueError as exc:
             raise ValueError(f"{key}={raw!r}: {exc}") from None
     return WebSettings(**kwargs)  # type: ignore[arg-type]
+
+
+def available_cpus() -> int:
+    """CPUs this process may use: its affinity mask, capped by a cgroup v2 CPU quota."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        n = os.cpu_count() or 1
+    try:
+        quota, period = Path("/sys/fs/cgroup/cpu.max").read_text().split()[:2]
+        if quota != "max":
+            n = min(n, max(1, math.ceil(int(quota) / int(period))))
+    except (OSError, ValueError):
+        pass
+    return max(1, n)
+
+
+def compute_processes(settings: WebSettings) -> int:
+    """Compute processes one worker starts.
+
+    ``settings.compute_processes`` when set; otherwise the CPUs shared out among the workers
+    (at least one each).
+    """
+    return settings.compute_processes or max(1, available_cpus() // settings.workers)

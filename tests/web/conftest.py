@@ -47,7 +47,9 @@ def model():
 
 
 def make_settings(**kw) -> WebSettings:
-    base = dict(max_fps=0, idle_timeout_s=10.0, send_timeout_s=5.0, max_message_bytes=2_000_000)
+    # in-process thread host unless a test asks for compute="process" (spawns children)
+    base = dict(max_fps=0, idle_timeout_s=10.0, send_timeout_s=5.0, max_message_bytes=2_000_000,
+                compute="thread")
     base.update(kw)
     return WebSettings(**base)
 
