@@ -114,6 +114,8 @@ class TrackingSession:
         self._resuming = False
         self._fapu: Any = None
         self._neutral: NDArray[np.float64] | None = None
+        self._neutral_key: object = None
+        self._fmap: Any = None
         self._faps: dict[int, int] = {}
         self._status: TrackStatus | None = None
         self._force_intra = False
@@ -211,22 +213,29 @@ class TrackingSession:
         return SessionFrame(result, dict(self._faps), chunk, intra, _tail(self._encoder), ms)
 
     def _map_faps(self, result: TrackResult) -> dict[int, int] | None:
-        from service.fap.fapu import faps_from_model, fapu_from_neutral
+        from service.fap.fapu import faps_from_model, fapu_from_neutral, load_feature_map
 
         if result.vertices.shape[0] == 0:
             return None
-        neutral = self._tracker.neutral_vertices
-        if neutral is None:  # not calibrated yet: the population's mean neutral face
-            geom = self._tracker.model.geom
-            neutral = geom.vertices(self._tracker.shape_units, np.zeros(geom.au_basis.shape[2]))
-        if self._neutral is None or not np.array_equal(neutral, self._neutral):
+        # the neutral face changes only when the calibration does (None: the population's
+        # mean neutral face until then)
+        key = self._tracker.calibration_key
+        if self._neutral is None or key != self._neutral_key:
+            neutral = self._tracker.neutral_vertices
+            if neutral is None:
+                geom = self._tracker.model.geom
+                neutral = geom.vertices(self._tracker.shape_units,
+                                        np.zeros(geom.au_basis.shape[2]))
             self._neutral = np.array(neutral, copy=True)
-            self._fapu = fapu_from_neutral(self._neutral)
+            self._neutral_key = key
+            self._fmap = load_feature_map()
+            self._fapu = fapu_from_neutral(self._neutral, self._fmap)
         pose = result.pose
         faps = faps_from_model(
-            self._neutral, result.vertices, pose.rx, pose.ry, pose.rz, self._fapu
+            self._neutral, result.vertices, pose.rx, pose.ry, pose.rz, self._fapu,
+            feature_map=self._fmap,
         )
-        return {int(k): int(v) for k, v in faps.items()}
+        return {int(k): v for k, v in faps.items()}
 
 
 #: Stuffing at an aligned position (0x7F) followed by ``fba_object_plane_start_code``.

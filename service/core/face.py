@@ -53,6 +53,14 @@ class FaceGeometry:
     au_basis: NDArray[np.float64]
     faces: NDArray[np.int64]
 
+    def __post_init__(self) -> None:
+        # one (3N, 21) basis: a single matrix-vector product per call (the per-frame path)
+        n = self.mean.shape[0]
+        both = np.concatenate([self.shape_basis, self.au_basis], axis=2).reshape(3 * n, -1)
+        object.__setattr__(self, "_flat_mean", _ro(self.mean.reshape(-1)))
+        object.__setattr__(self, "_flat_basis", _ro(both))
+        object.__setattr__(self, "_n_su", self.shape_basis.shape[2])
+
     @classmethod
     def from_wireframe(cls, wf: Wireframe) -> FaceGeometry:
         """Build the dense bases from a parsed ``.wfm``."""
@@ -82,7 +90,8 @@ class FaceGeometry:
     ) -> NDArray[np.float64]:
         """Model-frame vertices ``s_bar + S su + A au``, shape ``(N, 3)`` (or ``(len(idx), 3)``)."""
         if idx is None:
-            return self.mean + self.shape_basis @ su + self.au_basis @ au
+            x = np.concatenate([su, au])
+            return (self._flat_mean + self._flat_basis @ x).reshape(-1, 3)  # type: ignore[attr-defined]
         return self.mean[idx] + self.shape_basis[idx] @ su + self.au_basis[idx] @ au
 
     def project(

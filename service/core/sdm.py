@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -58,6 +59,12 @@ class SdmStage:
     weights: NDArray[np.float32]  # (D, 27)
     bias: NDArray[np.float32]  # (27,)
     alpha: float
+
+    @cached_property
+    def offset(self) -> NDArray[np.float32]:
+        """``bias - mu @ weights``: the stage as ``phi @ weights + offset`` (one product)."""
+        return (self.bias.astype(np.float64) - self.mu.astype(np.float64)
+                @ self.weights.astype(np.float64)).astype(np.float32)
 
 
 def to_norm_delta(th_from: NDArray[np.float64], th_to: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -194,7 +201,7 @@ def fit_ridge(
 
 def cascade_step(stage: SdmStage, phi: NDArray[np.float32]) -> NDArray[np.float64]:
     """Normalised update predicted by one stage from a feature vector (or a batch)."""
-    return ((phi - stage.mu) @ stage.weights + stage.bias).astype(np.float64)
+    return (phi @ stage.weights + stage.offset).astype(np.float64)
 
 
 @dataclass

@@ -253,6 +253,11 @@ class Tracker:
             return True
         return self._theta is None or self._bad + 1 >= self.options.max_bad_frames
 
+    @property
+    def calibration_key(self) -> object:
+        """Changes exactly when :attr:`neutral_vertices` does (for callers that cache it)."""
+        return self._calibration
+
     def calibration(self) -> dict | None:
         """The person's calibration as JSON, once fitted (None before)."""
         return None if self._calibration is None else self._calibration.to_json()

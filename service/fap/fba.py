@@ -269,6 +269,10 @@ def _dequant(q: int, qstep: int) -> int:
     return q * qstep if qstep != 0 else q
 
 
+#: Fap member of each 0-based FAP index (1..68), so hot paths skip the enum lookup.
+_FAPS: tuple[Fap, ...] = tuple(Fap(i + 1) for i in range(N_FAPS))
+
+
 def _quant(x: int, qstep: int) -> int:
     """Quantise like the reference encoder: round half away from zero, dead zone at qstep/2."""
     if qstep == 0:
@@ -381,7 +385,7 @@ class _FapState:
     def frame(
         self, index: int, pts: int, is_intra: bool, n_baps: int = 0, n_skip: int = 0
     ) -> FbaFrame:
-        faps = {Fap(i + 1): self.prev[i] for i in range(2, N_FAPS) if self.mask[i]}
+        faps = {_FAPS[i]: self.prev[i] for i in range(2, N_FAPS) if self.mask[i]}
         return FbaFrame(
             index=index,
             pts_ms=pts,
@@ -939,6 +943,7 @@ class FbaEncoder:
 
     def __init__(self, options: EncoderOptions | None = None) -> None:
         self.options = options if options is not None else EncoderOptions()
+        self._mask_numbers = frozenset(int(f) for f in self.options.mask)
         self._state = _FapState()
         self._writer = _BitWriter()
         self._open = False
@@ -1030,6 +1035,7 @@ class FbaEncoder:
         self._require_open()
         opts, st = self.options, self._state
         targets = list(st.prev)
+        in_mask = self._mask_numbers
         for key, value in faps.items():
             f = int(key)
             if not 3 <= f <= N_FAPS:
@@ -1037,7 +1043,7 @@ class FbaEncoder:
                     f"low-level FAP numbers are 3..68, got {key!r} "
                     "(pass FAP 1/2 as viseme=/expression=)"
                 )
-            if Fap(f) in opts.mask:
+            if f in in_mask:
                 targets[f - 1] = int(value)
         ve = list(st.ve_prev)
         if viseme is not None:
