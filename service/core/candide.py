@@ -12,6 +12,7 @@ unmirrored in the image.
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass, field
 from enum import IntEnum
@@ -333,9 +334,9 @@ def rotation_matrix(rx: float, ry: float, rz: float) -> NDArray[np.float64]:
     image), ``ry`` yaw, ``rz`` roll (positive: counter-clockwise in the model frame, which
     is clockwise-looking in the y-down image).
     """
-    cx, sx = np.cos(rx), np.sin(rx)
-    cy, sy = np.cos(ry), np.sin(ry)
-    cz, sz = np.cos(rz), np.sin(rz)
+    cx, sx = math.cos(rx), math.sin(rx)
+    cy, sy = math.cos(ry), math.sin(ry)
+    cz, sz = math.cos(rz), math.sin(rz)
     # Rz @ Ry @ Rx written out
     return np.array([
         [cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx],

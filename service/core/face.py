@@ -29,6 +29,9 @@ SU = slice(N_POSE, N_POSE + N_SU)
 AU = slice(N_POSE + N_SU, N_PARAMS)
 
 
+_XYZ = np.arange(3)
+
+
 def _ro(a: NDArray) -> NDArray:
     a = np.ascontiguousarray(a)
     a.setflags(write=False)
@@ -89,10 +92,11 @@ class FaceGeometry:
         self, su: NDArray[np.float64], au: NDArray[np.float64], idx: NDArray[np.int64] | None = None
     ) -> NDArray[np.float64]:
         """Model-frame vertices ``s_bar + S su + A au``, shape ``(N, 3)`` (or ``(len(idx), 3)``)."""
+        x = np.concatenate([su, au])
         if idx is None:
-            x = np.concatenate([su, au])
             return (self._flat_mean + self._flat_basis @ x).reshape(-1, 3)  # type: ignore[attr-defined]
-        return self.mean[idx] + self.shape_basis[idx] @ su + self.au_basis[idx] @ au
+        rows = (3 * np.asarray(idx)[:, None] + _XYZ).ravel()
+        return (self._flat_mean[rows] + self._flat_basis[rows] @ x).reshape(-1, 3)  # type: ignore[attr-defined]
 
     def project(
         self, theta: NDArray[np.float64], idx: NDArray[np.int64] | None = None
@@ -104,10 +108,8 @@ class FaceGeometry:
 
 def project_points(v: NDArray[np.float64], pose: NDArray[np.float64]) -> NDArray[np.float64]:
     """Weak-perspective projection of model points ``(K, 3)`` with pose ``(6,)``."""
-    rx, ry, rz, tx, ty, s = pose
+    rx, ry, rz, tx, ty, s = (float(p) for p in pose)
     rot = rotation_matrix(rx, ry, rz)
-    xy = v @ rot[:2].T
-    out = np.empty((v.shape[0], 2))
-    out[:, 0] = s * xy[:, 0] + tx
-    out[:, 1] = -s * xy[:, 1] + ty
-    return out
+    # image x = s (R v)_x + tx, image y = -s (R v)_y + ty (y down), in one product
+    a = rot[:2].T * np.array([s, -s])
+    return v @ a + np.array([tx, ty])

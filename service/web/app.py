@@ -537,7 +537,7 @@ class _Connection:
             next_start = time.perf_counter() + period
             assert self.session is not None and self.spec is not None
             try:
-                out = await self.session.track(self.spec, frame)
+                out = await self.session.track(self.spec, frame, hello.outputs.points)
             except FrameError as exc:
                 await self._error(exc.code, str(exc), frame.seq)
                 continue

@@ -29,9 +29,11 @@ import socket
 import struct
 import time
 from concurrent.futures import Executor, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from service.session import SessionFrame, SessionOptions, TrackingSession
 
@@ -72,8 +74,14 @@ class Tracked:
     calibration: dict[str, Any] | None
 
 
-def track_frame(session: TrackingSession, spec: FrameSpec, frame: Frame) -> Tracked:
+def track_frame(
+    session: TrackingSession, spec: FrameSpec, frame: Frame, with_points: bool = True
+) -> Tracked:
     """Decode, track, map and encode one frame (one call per session at a time).
+
+    Without ``with_points`` the result's mesh arrays (points, vertices, landmarks) are left
+    out of what is returned: a client that did not ask for points never needs them, and
+    the reply crosses the process boundary five times smaller.
 
     Raises
     ------
@@ -92,8 +100,16 @@ def track_frame(session: TrackingSession, spec: FrameSpec, frame: Frame) -> Trac
     except ValueError as exc:
         code = ErrorCode.TIMESTAMP_BACKWARDS if "timestamp" in str(exc) else ErrorCode.BAD_FRAME
         raise FrameError(code, f"tracker refused the frame: {exc}") from None
+    if not with_points:
+        r = out.result
+        out = replace(out, result=replace(r, points=_NO_POINTS, vertices=_NO_VERTICES,
+                                          landmarks=_NO_POINTS))
     ms = (time.perf_counter() - t0) * 1000.0
     return Tracked(out, ms, session.n_reinits > n_reinits, session.calibration())
+
+
+_NO_POINTS = np.zeros((0, 2))
+_NO_VERTICES = np.zeros((0, 3))
 
 
 class SessionHandle:
@@ -134,13 +150,13 @@ class SessionHandle:
         """Return the person calibration, or None."""
         return await self._call("calibration")
 
-    async def track(self, spec: FrameSpec, frame: Frame) -> Tracked:
+    async def track(self, spec: FrameSpec, frame: Frame, with_points: bool = True) -> Tracked:
         """Run :func:`track_frame` for this session off the event loop."""
         if self._local is not None:
             assert isinstance(self._host, ThreadHost)
-            return await self._host.run(track_frame, self._local, spec, frame)
+            return await self._host.run(track_frame, self._local, spec, frame, with_points)
         assert self.child is not None
-        return await self.child.call(_child_track, self.sid, spec, frame)
+        return await self.child.call(_child_track, self.sid, spec, frame, with_points)
 
     async def close(self) -> None:
         """Free the session's state."""
@@ -366,8 +382,8 @@ def _child_call(sid: str, method: str, *args: Any) -> Any:
     return getattr(_SESSIONS[sid], method)(*args)
 
 
-def _child_track(sid: str, spec: FrameSpec, frame: Frame) -> Tracked:
-    return track_frame(_SESSIONS[sid], spec, frame)
+def _child_track(sid: str, spec: FrameSpec, frame: Frame, with_points: bool) -> Tracked:
+    return track_frame(_SESSIONS[sid], spec, frame, with_points)
 
 
 def _child_close(sid: str) -> int:
