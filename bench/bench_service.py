@@ -117,6 +117,19 @@ def loop_lateness(jpegs: list[bytes]) -> np.ndarray:
     return np.percentile(late, [50, 95, 99])
 
 
+def steal_fraction_since(prev: tuple[int, int] | None) -> tuple[tuple[int, int], float]:
+    """(total, steal) jiffies now from /proc/stat and the steal fraction since ``prev``.
+
+    Steal is time the hypervisor ran someone else while this VM wanted the CPU: with it the
+    same code gets fewer cycles, so it is printed beside every row.
+    """
+    f = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    now = (sum(f[:8]), f[7] if len(f) > 7 else 0)
+    if prev is None or now[0] == prev[0]:
+        return now, 0.0
+    return now, (now[1] - prev[1]) / (now[0] - prev[0])
+
+
 def tree_cpu_seconds(root: int) -> float:
     """User + system CPU seconds of process ``root`` and all its descendants (Linux /proc)."""
     tick = os.sysconf("SC_CLK_TCK")
@@ -136,6 +149,12 @@ def tree_cpu_seconds(root: int) -> float:
         total += stats.get(pid, (0, 0.0))[1]
         todo.extend(c for c, (pp, _) in stats.items() if pp == pid)
     return total
+
+
+def proc_cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of one process (the server's event-loop process)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def start_server(workers: int, compute: str) -> tuple[subprocess.Popen, int]:
@@ -158,17 +177,29 @@ def start_server(workers: int, compute: str) -> tuple[subprocess.Popen, int]:
     raise RuntimeError("server not ready")
 
 
+#: Frames of each session (its first second) after which it counts as "steady": the first
+#: frame of every session runs the face detector (~30 ms), and all sessions start at once.
+STEADY_AFTER = 25
+
+
 async def one_session(url: str, jpegs: list[bytes], seconds: float, out: dict) -> None:
     async with TrackClient(url, frame={"encoding": "jpeg"}, mode="live", fps=25,
                            outputs={"json": True, "fba": True}, max_reconnects=0) as c:  # fmt: skip
         server_lat: list[float] = []
         track_ms: list[float] = []
+        sent_at: dict[int, float] = {}
+        steady_rtt: list[float] = []
+        replied: set[int] = set()
 
         async def recv() -> None:
             async for ev in c.events():
                 if isinstance(ev, FrameEvent):
                     server_lat.append(ev.reply.latency_ms)
                     track_ms.append(ev.reply.track_ms)
+                    seq = ev.reply.seq
+                    replied.add(seq)
+                    if seq >= STEADY_AFTER:
+                        steady_rtt.append((time.perf_counter() - sent_at[seq]) * 1000.0)
 
         rt = asyncio.create_task(recv())
         t0 = time.perf_counter()
@@ -177,10 +208,15 @@ async def one_session(url: str, jpegs: list[bytes], seconds: float, out: dict) -
             due = t0 + i / 25.0
             if due > now:
                 await asyncio.sleep(due - now)
+            sent_at[i] = time.perf_counter()
             await c.send(jpegs[i % len(jpegs)], round(i * 40))
             i += 1
         end = await c.end()
         await rt
+        out.setdefault("steady_rtt", []).extend(steady_rtt)
+        out["steady_sent"] = out.get("steady_sent", 0) + max(0, i - STEADY_AFTER)
+        out["steady_dropped"] = out.get("steady_dropped", 0) + sum(
+            1 for q in range(STEADY_AFTER, i) if q not in replied)
         out.setdefault("rtt", []).extend(c.stats.latencies_ms)
         out.setdefault("srv", []).extend(server_lat)
         out.setdefault("track", []).extend(track_ms)
@@ -214,7 +250,7 @@ def main() -> int:
     jpegs = load_jpegs(100)
     bare = bare_fps(jpegs)
     print(
-        f"bare single-process TrackingSession on 640x480 JPEG: {bare:.1f} fps "
+        f"bare per-frame function (track_frame) on 640x480 JPEG, one process: {bare:.1f} fps "
         f"(load average {os.getloadavg()[0]:.2f})"
     )
     late = loop_lateness(jpegs)
@@ -230,8 +266,12 @@ def main() -> int:
         try:
             for n in args.sessions:
                 cpu0, own0 = tree_cpu_seconds(proc.pid), time.process_time()
+                loop0 = proc_cpu_seconds(proc.pid)
+                st0, _ = steal_fraction_since(None)
                 r = asyncio.run(load(url, jpegs, n, args.seconds))
+                _, steal = steal_fraction_since(st0)
                 srv_cpu = (tree_cpu_seconds(proc.pid) - cpu0) / r["wall"]
+                loop_cpu = (proc_cpu_seconds(proc.pid) - loop0) / r["wall"]
                 cli_cpu = (time.process_time() - own0) / r["wall"]
                 rtt = np.array(r["rtt"]) if r["rtt"] else np.zeros(1)
                 srv = np.array(r["srv"]) if r["srv"] else np.zeros(1)
@@ -239,8 +279,11 @@ def main() -> int:
                 fps = r["done"] / args.seconds
                 pct = np.percentile(rtt, [50, 95, 99])
                 s95, t50 = np.percentile(srv, 95), np.median(trk)
+                st = np.array(r["steady_rtt"]) if r["steady_rtt"] else np.zeros(1)
+                st95 = np.percentile(st, 95)
+                steady = (st95, r["steady_dropped"], r["steady_sent"])
                 rows.append((n, n * 25, fps, fps / bare, *pct, s95, t50, r["dropped"], r["sent"],
-                             srv_cpu, cli_cpu))
+                             srv_cpu, loop_cpu, cli_cpu, *steady, steal))
                 print(f"{compute} N={n:3d} done", flush=True)
         finally:
             proc.terminate()
@@ -253,13 +296,16 @@ def main() -> int:
         print(
             "| N | offered fps | served fps | served / bare | RTT p50 ms | p95 | p99 "
             "| server latency p95 ms | server track p50 ms | dropped / sent "
-            "| server CPU (cores) | client CPU (cores) |"
+            "| server CPU (cores) | of it event loop | client CPU (cores) | steady RTT p95 ms "
+            "| steady dropped / sent | CPU steal |"
         )
-        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-        for n, off, fps, ratio, p50, p95, p99, s95, t50, dr, sent, sc, cc in rows:
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+        for (n, off, fps, ratio, p50, p95, p99, s95, t50, dr, sent, sc, lc, cc, st95, sdr,
+             ssent, steal) in rows:
             print(
                 f"| {n} | {off} | {fps:.1f} | {ratio:.2f} | {p50:.1f} | {p95:.1f} | {p99:.1f} "
-                f"| {s95:.1f} | {t50:.1f} | {dr} / {sent} | {sc:.2f} | {cc:.2f} |"
+                f"| {s95:.1f} | {t50:.1f} | {dr} / {sent} | {sc:.2f} | {lc:.2f} | {cc:.2f} "
+                f"| {st95:.1f} | {sdr} / {ssent} | {steal:.0%} |"
             )
         print()
     return 0

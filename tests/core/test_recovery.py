@@ -69,3 +69,31 @@ def test_saved_calibration_reloads_to_the_same_parameters(model, frames, tmp_pat
     r1 = Tracker(model, calibration_in=cal).track(frames[70], 0)
     r2 = again.track(frames[70], 0)
     np.testing.assert_allclose(r1.points, r2.points)
+
+
+def test_grey_frames_while_tracking_follow_the_face_like_colour(model, frames):
+    """The service decodes frames to grey whenever ``Tracker.wants_colour`` is False: that
+    tracker follows the face as the colour-fed one does, asks for colour only to find the
+    face, and still flags and re-acquires it after a gap."""
+    first = Tracker(model).track(frames[0], 0)
+    x0, y0 = first.points.min(0).astype(int)
+    x1, y1 = first.points.max(0).astype(int)
+    seq = insert_gaps(frames, [60], 25, "blank", (x0, y0, x1 - x0, y1 - y0))
+    colour, grey = Tracker(model), Tracker(model)
+    n_colour = 0  # colour frames asked for while a face was in view
+    diffs = []
+    states = []
+    for i, (f, label) in enumerate(seq):
+        rc = colour.track(f, i * 40)
+        want = grey.wants_colour
+        n_colour += want and label != "gap"
+        rg = grey.track(f if want else cv2.cvtColor(f, cv2.COLOR_BGR2GRAY), i * 40)
+        states.append(rg.status)
+        if rc.status is TrackStatus.TRACKING and rg.status is TrackStatus.TRACKING:
+            diffs.append(np.abs(rc.points - rg.points).mean() / rc.pose.scale)
+    assert n_colour <= 5, n_colour  # the first frame and the search after the gap
+    assert len(diffs) > 80 and np.median(diffs) < 0.01, np.median(diffs)
+    gap = [lab == "gap" for _, lab in seq]
+    j = len(gap) - gap[::-1].index(True)  # first frame after the gap
+    assert states[j - 1] in (TrackStatus.LOST, TrackStatus.RECOVERING)
+    assert TrackStatus.TRACKING in states[j : j + REACQUIRE_FRAMES + 1]

@@ -68,3 +68,21 @@ def test_protocol_doc_schemas_are_current():
 
     doc = (Path(__file__).resolve().parents[2] / "docs" / "protocol.md").read_text()
     assert schemas_markdown() in doc, "run: python -m service.web.protocol --write"
+
+
+def test_decode_to_grey_while_tracking():
+    jpg = cv2.imencode(".jpg", IMG)[1].tobytes()
+    spec = FrameSpec(FrameEncoding.JPEG, None, None, 1 << 20)
+    bgr = decode_payload(spec, jpg)
+    grey = decode_payload(spec, jpg, colour=False)
+    assert bgr.shape == (48, 64, 3) and grey.shape == (48, 64)
+    # libjpeg's luma is about the grey of its own colour decode (which goes through
+    # subsampled chroma and rounding: a few levels at sharp colour edges)
+    d = np.abs(grey.astype(int) - cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY))
+    assert d.mean() < 1.0 and d.max() <= 10
+    raw = FrameSpec(FrameEncoding.GREY, 64, 48, 1 << 20)
+    g = IMG[:, :, 0].copy()
+    assert decode_payload(raw, g.tobytes(), colour=False).shape == (48, 64)
+    assert decode_payload(raw, g.tobytes()).shape == (48, 64, 3)
+    raw_bgr = FrameSpec(FrameEncoding.BGR, 64, 48, 1 << 20)
+    assert decode_payload(raw_bgr, IMG.tobytes(), colour=False).shape == (48, 64, 3)

@@ -48,3 +48,19 @@ def test_serve_subcommand_is_registered():
 
     args = build_parser().parse_args(["serve", "--port", "9", "--workers", "1"])
     assert args.port == 9 and args.workers == 1 and callable(args.func)
+
+
+def test_compute_and_websocket_settings():
+    from service.web.settings import available_cpus, compute_processes
+
+    s = settings_from_env({"FACETRACK_WS_DEFLATE": "true", "FACETRACK_COMPUTE_PROCESSES": "3"})
+    assert s.ws_deflate is True and compute_processes(s) == 3
+    assert settings_from_env({"FACETRACK_WS_DEFLATE": "0"}).ws_deflate is False
+    d = WebSettings()
+    assert d.compute == "process" and d.workers == 1 and d.ws_deflate is False
+    assert compute_processes(d) == available_cpus() >= 1
+    assert compute_processes(WebSettings(workers=2)) == max(1, available_cpus() // 2)
+    with pytest.raises(ValueError, match="FACETRACK_WS_DEFLATE"):
+        settings_from_env({"FACETRACK_WS_DEFLATE": "maybe"})
+    with pytest.raises(ValueError, match="COMPUTE_PROCESSES"):
+        WebSettings(compute_processes=-1)

@@ -364,3 +364,38 @@ def test_process_host_gives_the_same_replies_as_the_thread_host(app_factory, jpe
             return out
 
     assert run(compute="process") == run(compute="thread")
+
+
+def test_process_host_balances_sessions_and_survives_a_dead_compute_process(app_factory, jpegs):
+    """Two compute processes: sessions go to the least loaded; one killed mid-session closes
+    its session with 1011 (the client resumes), the other session goes on, and the next
+    session gets a fresh process."""
+    import os
+    import signal
+
+    app = app_factory(compute="process", compute_processes=2)
+    with TestClient(app) as c, c.websocket_connect(URL) as a, c.websocket_connect(URL) as b:
+        open_session(a)
+        open_session(b)
+        host = app.state.host
+        assert sorted(ch.n_sessions for ch in host.children) == [1, 1]
+        a.send_bytes(frame(0, 0, jpegs[0]))
+        assert recv_reply(a)[0]["type"] == "frame"
+        victim = host.children[0]
+        os.kill(victim.proc.pid, signal.SIGKILL)
+        victim.proc.join(10)
+        # whichever session lived there is closed with 1011; the other one is served
+        results = {}
+        for name, ws in (("a", a), ("b", b)):
+            ws.send_bytes(frame(1, 40, jpegs[1]))
+            try:
+                results[name] = recv_reply(ws)[0]["type"]
+            except WebSocketDisconnect as exc:
+                results[name] = exc.code
+        assert sorted(results.values(), key=str) == [CloseCode.INTERNAL_ERROR, "frame"]
+        with c.websocket_connect(URL) as d:
+            open_session(d)
+            d.send_bytes(frame(0, 0, jpegs[2]))
+            assert recv_reply(d)[0]["type"] == "frame"
+            assert all(ch.alive for ch in host.children)
+            assert host.children[0] is not victim
