@@ -61,6 +61,11 @@ class SdmStage:
     alpha: float
 
     @cached_property
+    def weights_t(self) -> NDArray[np.float32]:
+        """``weights`` transposed and contiguous: a faster matrix-vector product per frame."""
+        return np.ascontiguousarray(self.weights.T)
+
+    @cached_property
     def offset(self) -> NDArray[np.float32]:
         """``bias - mu @ weights``: the stage as ``phi @ weights + offset`` (one product)."""
         return (self.bias.astype(np.float64) - self.mu.astype(np.float64)
@@ -201,6 +206,8 @@ def fit_ridge(
 
 def cascade_step(stage: SdmStage, phi: NDArray[np.float32]) -> NDArray[np.float64]:
     """Normalised update predicted by one stage from a feature vector (or a batch)."""
+    if phi.ndim == 1:
+        return (stage.weights_t @ phi + stage.offset).astype(np.float64)
     return (phi @ stage.weights + stage.offset).astype(np.float64)
 
 
