@@ -10,7 +10,6 @@ No web library is imported here: the session is a plain object over arrays, test
 
 from __future__ import annotations
 
-import copy
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -210,7 +209,7 @@ class TrackingSession:
         self.n_encoded += 1
         self.n_frames += 1
         ms = (time.perf_counter() - t0) * 1000.0
-        return SessionFrame(result, dict(self._faps), chunk, intra, _tail(self._encoder), ms)
+        return SessionFrame(result, dict(self._faps), chunk, intra, self._encoder.tail(), ms)
 
     def _map_faps(self, result: TrackResult) -> dict[int, int] | None:
         from service.fap.fapu import faps_from_model, fapu_from_neutral, load_feature_map
@@ -240,18 +239,3 @@ class TrackingSession:
 
 #: Stuffing at an aligned position (0x7F) followed by ``fba_object_plane_start_code``.
 _STUFFED_PLANE_START = b"\x7f\x00\x00\x01\xbb"
-
-
-def _tail(encoder: Any) -> bytes:
-    """Return the encoder's pending bits completed by stuffing (0x7F when aligned).
-
-    Equal to ``copy.deepcopy(encoder).end()[:-4]`` (tested) without deep-copying the whole
-    encoder (milliseconds): only its bit writer, which holds under 8 bits here, is copied and
-    stuffed. FbaEncoder has no public accessor for this; the fallback is the full copy.
-    """
-    writer = getattr(encoder, "_writer", None)
-    if writer is None or not hasattr(writer, "stuffing") or not hasattr(writer, "take"):
-        return copy.deepcopy(encoder).end()[:-4]
-    w = copy.deepcopy(writer)
-    w.stuffing()
-    return bytes(w.take())

@@ -991,6 +991,21 @@ class FbaEncoder:
         """Make the next frame an intra frame (e.g. after a resumption or a seek)."""
         self._force = True
 
+    def tail(self) -> bytes:
+        """What :meth:`end` would write before the end code, leaving the stream open.
+
+        The pending bits (under 8 after each frame) completed by stuffing, ``0x7F`` when
+        aligned; empty when the stream already stands aligned for a start code. A receiver
+        whose connection drops appends it to close its copy of the stream at this frame.
+        """
+        self._require_open()
+        if self._aligned_for_sc:
+            return b""
+        bits = list(self._writer.pending)
+        bits.append(0)
+        bits.extend([1] * (-len(bits) % 8))
+        return np.packbits(np.array(bits, dtype=np.uint8)).tobytes()
+
     def end(self) -> bytes:
         """Close the stream: the pending bits, stuffing and ``00 00 01 B1``."""
         self._require_open()

@@ -7,18 +7,20 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from service.fap.fba import EncoderOptions, FbaEncoder, decode
-from service.session import SessionOptions, TrackingSession, _tail
+from service.session import SessionOptions, TrackingSession
 
 
-def test_tail_matches_encoder_end_oracle():
+@pytest.mark.parametrize("starts", ["intra", "all"])
+def test_tail_matches_encoder_end_oracle(starts):
     rng = np.random.default_rng(0)
-    enc = FbaEncoder(EncoderOptions(fap_quant=1))
+    enc = FbaEncoder(EncoderOptions(fap_quant=1, plane_start_codes=starts))
     enc.header()
     for _ in range(40):
         enc.encode_frame({3: int(rng.integers(-200, 200)), 48: int(rng.integers(-9000, 9000))})
-        assert _tail(enc) == copy.deepcopy(enc).end()[:-4]
+        assert enc.tail() == copy.deepcopy(enc).end()[:-4]
 
 
 def test_session_stream_and_counters(model, clip_frames):
