@@ -30,16 +30,18 @@ class Server:
         self.http_url = f"http://127.0.0.1:{port}"
 
     def rss_kib(self) -> int:
-        """Resident memory of the server process(es), KiB."""
-        pids = [self.proc.pid]
-        children = Path(f"/proc/{self.proc.pid}/task/{self.proc.pid}/children")
-        if children.exists():
-            pids += [int(p) for p in children.read_text().split()]
-        total = 0
-        for pid in pids:
-            for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-                if line.startswith("VmRSS:"):
-                    total += int(line.split()[1])
+        """Resident memory of the server's whole process tree (workers, compute processes)."""
+        total, todo = 0, [self.proc.pid]
+        while todo:
+            pid = todo.pop()
+            try:
+                for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+                    if line.startswith("VmRSS:"):
+                        total += int(line.split()[1])
+                for task in Path(f"/proc/{pid}/task").iterdir():
+                    todo += [int(c) for c in (task / "children").read_text().split()]
+            except OSError:  # exited meanwhile
+                continue
         return total
 
     def metric(self, name: str) -> float:
@@ -97,6 +99,6 @@ def stop_server(server: Server) -> None:
 
 @pytest.fixture(scope="session")
 def server(tmp_path_factory):
-    s = start_server(tmp_path_factory.mktemp("server"), workers=2)  # as deployed
+    s = start_server(tmp_path_factory.mktemp("server"))  # as deployed: 1 worker, 2 compute
     yield s
     stop_server(s)
