@@ -19,23 +19,29 @@ import tempfile
 import time
 import uuid
 from collections import deque
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncIterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
 
 import cv2
-import numpy as np
 from fastapi import FastAPI, HTTPException, Request, WebSocket
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from starlette.websockets import WebSocketDisconnect
 
-from service.session import SessionFrame, SessionOptions, TrackingSession
+from service.session import SessionFrame, SessionOptions
 
-from .compute import ComputeLost, Frame, ProcessHost, SessionHandle, ThreadHost
-from .frames import FrameError, FrameSpec, check_payload, decode_payload
+from .compute import (
+    ComputeLost,
+    Frame,
+    ProcessHost,
+    SessionHandle,
+    ThreadHost,
+    UploadHandle,
+)
+from .frames import FrameError, FrameSpec, check_payload
 from .metrics import CONTENT_TYPE_LATEST, Metrics
 from .protocol import (
     PROTOCOL_VERSION,
@@ -62,8 +68,6 @@ from .settings import WebSettings, compute_processes, settings_from_env
 __all__ = ["create_app", "app_factory", "load_service_model"]
 
 log = logging.getLogger("facetrack.web")
-
-_IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".pgm", ".ppm", ".tif", ".tiff"})
 
 
 def load_service_model(settings: WebSettings) -> Any:
@@ -690,67 +694,18 @@ async def _save_upload(
     return paths, options
 
 
-def _frames_of(
-    paths: list[Path], max_pixels: int
-) -> tuple[Iterator[np.ndarray | FrameError], int | None, float]:
-    """Frames of an upload: ``(iterator of BGR images, count or None, fps or 0)``."""
-    images = [p for p in paths if p.suffix in _IMAGE_SUFFIXES]
-    if len(paths) == 1 and not images:
-        cap = cv2.VideoCapture(str(paths[0]))
-        if not cap.isOpened():
-            raise ValueError("the uploaded file is not a video OpenCV can read")
-        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or None
-        fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
-        w = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
-        h = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
-        if w * h > max_pixels:
-            cap.release()
-            raise ValueError(f"video is {w}x{h}; max_pixels is {max_pixels}")
-
-        def video() -> Iterator[np.ndarray | FrameError]:
-            try:
-                while True:
-                    ok, img = cap.read()
-                    if not ok:
-                        return
-                    yield img
-            finally:
-                cap.release()
-
-        return video(), n, fps
-    if len(images) != len(paths):
-        raise ValueError("upload one video, or only image files (.jpg, .png, ...)")
-
-    def stills() -> Iterator[np.ndarray | FrameError]:
-        for p in images:
-            data = p.read_bytes()
-            enc = FrameEncoding.PNG if data[:4] == b"\x89PNG" else FrameEncoding.JPEG
-            try:
-                if enc is FrameEncoding.JPEG and data[:2] != b"\xff\xd8":
-                    img = cv2.imread(str(p), cv2.IMREAD_COLOR)  # bmp, pgm, tiff
-                    if img is None or img.shape[0] * img.shape[1] > max_pixels:
-                        raise FrameError(ErrorCode.UNDECODABLE, "not readable within max_pixels")
-                    yield img
-                else:
-                    yield decode_payload(FrameSpec(enc, None, None, max_pixels), data)
-            except FrameError as exc:  # one bad image does not end the upload
-                yield FrameError(exc.code, f"{p.name}: {exc}")
-
-    return stills(), len(images), 0.0
-
-
 async def _upload_stream(
     app: FastAPI, paths: list[Path], options: UploadOptions, tmp: tempfile.TemporaryDirectory[str]
 ) -> AsyncIterator[bytes]:
     settings: WebSettings = app.state.settings
-    pool: ThreadPoolExecutor = app.state.pool
     metrics: Metrics = app.state.metrics
-    loop = asyncio.get_running_loop()
-    frames: Iterator[np.ndarray | FrameError] | None = None
+    host: ThreadHost | ProcessHost = app.state.host
+    job: UploadHandle | None = None
     try:
         try:
-            source, n_total, video_fps = await loop.run_in_executor(
-                pool, _frames_of, paths, settings.max_pixels
+            # decoding and tracking run where the sessions do (a compute process by default)
+            job, n_total, video_fps = await host.open_upload(
+                uuid.uuid4().hex, paths, settings.max_pixels
             )
         except (ValueError, FrameError) as exc:
             yield _line({"type": "error", "code": "bad_upload", "message": str(exc)})
@@ -760,15 +715,13 @@ async def _upload_stream(
         if n_total is not None:
             n_total = min(n_total, limit)
         opts = session_options(fps, options.fba, options.calibration)
-        frames = source  # closed in the finally below
-        session = await loop.run_in_executor(pool, TrackingSession, app.state.model, opts)
-        chunks: deque[bytes] = deque([session.header()])
+        chunks: deque[bytes] = deque([await job.start(opts)])
         yield _line(UploadProgress(n_done=0, n_total=n_total).model_dump())
         last_progress = time.perf_counter()
         i = 0
         while i < limit:
             try:
-                step = await loop.run_in_executor(pool, _upload_step, source, session, i, fps)
+                step = await job.step(i, fps, options.points)
             except (ValueError, FrameError) as exc:
                 yield _line({"type": "error", "code": "bad_frame", "seq": i, "message": str(exc)})
                 i += 1
@@ -791,32 +744,25 @@ async def _upload_stream(
             if time.perf_counter() - last_progress > 0.5:
                 last_progress = time.perf_counter()
                 yield _line(UploadProgress(n_done=i, n_total=n_total).model_dump())
-        chunks.append(session.end())
+        end, calibration = await job.end()
+        chunks.append(end)
         yield _line(UploadProgress(n_done=i, n_total=n_total).model_dump())
         done = UploadDone(
             n_frames=i,
             fps=fps,
             fba_base64=base64.b64encode(b"".join(chunks)).decode("ascii"),
-            calibration=session.calibration(),
+            calibration=calibration,
         )
         yield _line(done.model_dump())
+    except ComputeLost as exc:  # the compute process died mid-upload: say so, end cleanly
+        log.error("upload: %s", exc)
+        metrics.compute_lost.inc()
+        yield _line({"type": "error", "code": "compute_lost", "message": str(exc)})
     finally:
-        close = getattr(frames, "close", None)
-        if close is not None:
+        if job is not None:
             with contextlib.suppress(Exception):
-                await loop.run_in_executor(pool, close)  # releases the VideoCapture
+                await asyncio.shield(job.close())  # releases the VideoCapture
         tmp.cleanup()
-
-
-def _upload_step(
-    frames: Iterator[np.ndarray | FrameError], session: TrackingSession, i: int, fps: float
-) -> SessionFrame | None:
-    img = next(frames, None)
-    if img is None:
-        return None
-    if isinstance(img, FrameError):
-        raise img
-    return session.track(img, int(round(i * 1000.0 / fps)))
 
 
 def _line(obj: dict[str, Any]) -> bytes:

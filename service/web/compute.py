@@ -28,25 +28,31 @@ import pickle
 import socket
 import struct
 import time
+from collections.abc import Iterator
 from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from service.session import SessionFrame, SessionOptions, TrackingSession
 
 from .frames import FrameError, FrameSpec, decode_payload
-from .protocol import ErrorCode, FrameFlag
+from .protocol import ErrorCode, FrameEncoding, FrameFlag
 
 __all__ = [
+    "IMAGE_SUFFIXES",
     "ComputeLost",
     "Frame",
     "ProcessHost",
     "SessionHandle",
     "ThreadHost",
     "Tracked",
+    "UploadHandle",
+    "UploadJob",
+    "frames_of",
     "track_frame",
 ]
 
@@ -101,15 +107,158 @@ def track_frame(
         code = ErrorCode.TIMESTAMP_BACKWARDS if "timestamp" in str(exc) else ErrorCode.BAD_FRAME
         raise FrameError(code, f"tracker refused the frame: {exc}") from None
     if not with_points:
-        r = out.result
-        out = replace(out, result=replace(r, points=_NO_POINTS, vertices=_NO_VERTICES,
-                                          landmarks=_NO_POINTS))
+        out = _slim(out)
     ms = (time.perf_counter() - t0) * 1000.0
     return Tracked(out, ms, session.n_reinits > n_reinits, session.calibration())
 
 
 _NO_POINTS = np.zeros((0, 2))
 _NO_VERTICES = np.zeros((0, 3))
+
+
+def _slim(out: SessionFrame) -> SessionFrame:
+    """The frame without its mesh arrays (points, vertices, landmarks)."""
+    r = replace(out.result, points=_NO_POINTS, vertices=_NO_VERTICES, landmarks=_NO_POINTS)
+    return replace(out, result=r)
+
+
+#: File suffixes an upload may use for still images.
+IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".pgm", ".ppm", ".tif", ".tiff"})
+
+
+def frames_of(
+    paths: list[Path], max_pixels: int
+) -> tuple[Iterator[np.ndarray | FrameError], int | None, float]:
+    """Frames of an upload: ``(iterator of BGR images, count or None, fps or 0)``.
+
+    One video file, or image files only; a bad image yields a FrameError in its place.
+    """
+    images = [p for p in paths if p.suffix in IMAGE_SUFFIXES]
+    if len(paths) == 1 and not images:
+        cap = cv2.VideoCapture(str(paths[0]))
+        if not cap.isOpened():
+            raise ValueError("the uploaded file is not a video OpenCV can read")
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or None
+        fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+        w = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+        h = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        if w * h > max_pixels:
+            cap.release()
+            raise ValueError(f"video is {w}x{h}; max_pixels is {max_pixels}")
+
+        def video() -> Iterator[np.ndarray | FrameError]:
+            try:
+                while True:
+                    ok, img = cap.read()
+                    if not ok:
+                        return
+                    yield img
+            finally:
+                cap.release()
+
+        return video(), n, fps
+    if len(images) != len(paths):
+        raise ValueError("upload one video, or only image files (.jpg, .png, ...)")
+
+    def stills() -> Iterator[np.ndarray | FrameError]:
+        for p in images:
+            data = p.read_bytes()
+            enc = FrameEncoding.PNG if data[:4] == b"\x89PNG" else FrameEncoding.JPEG
+            try:
+                if enc is FrameEncoding.JPEG and data[:2] != b"\xff\xd8":
+                    img = cv2.imread(str(p), cv2.IMREAD_COLOR)  # bmp, pgm, tiff
+                    if img is None or img.shape[0] * img.shape[1] > max_pixels:
+                        raise FrameError(ErrorCode.UNDECODABLE, "not readable within max_pixels")
+                    yield img
+                else:
+                    yield decode_payload(FrameSpec(enc, None, None, max_pixels), data)
+            except FrameError as exc:  # one bad image does not end the upload
+                yield FrameError(exc.code, f"{p.name}: {exc}")
+
+    return stills(), len(images), 0.0
+
+
+
+class UploadJob:
+    """One HTTP upload's frames and session, living where it is tracked.
+
+    Created from the saved files (:func:`frames_of`), then ``start`` (the session and the FBA
+    header), ``step`` per frame, ``end``, and ``close`` (which releases a VideoCapture).
+    """
+
+    def __init__(self, model: Any, paths: list[Path], max_pixels: int) -> None:
+        self.model = model
+        self.frames, self.n_total, self.video_fps = frames_of(paths, max_pixels)
+        self.session: TrackingSession | None = None
+
+    def start(self, options: SessionOptions) -> bytes:
+        """Create the session; returns the FBA header chunk."""
+        self.session = TrackingSession(self.model, options)
+        return self.session.header()
+
+    def step(self, i: int, fps: float, with_points: bool) -> SessionFrame | None:
+        """Track frame ``i`` (None after the last); raises FrameError for a bad image."""
+        assert self.session is not None
+        img = next(self.frames, None)
+        if img is None:
+            return None
+        if isinstance(img, FrameError):
+            raise img
+        out = self.session.track(img, int(round(i * 1000.0 / fps)))
+        return out if with_points else _slim(out)
+
+    def end(self) -> tuple[bytes, dict[str, Any] | None]:
+        """The FBA end chunk and the person calibration."""
+        assert self.session is not None
+        return self.session.end(), self.session.calibration()
+
+    def close(self) -> None:
+        """Release the frame source."""
+        close = getattr(self.frames, "close", None)
+        if close is not None:
+            close()
+
+
+class UploadHandle:
+    """The async face of an :class:`UploadJob` in a host."""
+
+    def __init__(self, host: ThreadHost | ProcessHost, jid: str, local: UploadJob | None,
+                 child: _Child | None = None) -> None:  # fmt: skip
+        self._host = host
+        self.jid = jid
+        self._local = local
+        self.child = child
+        self._closed = False
+
+    async def _call(self, method: str, *args: Any) -> Any:
+        if self._local is not None:
+            assert isinstance(self._host, ThreadHost)
+            return await self._host.run(getattr(self._local, method), *args)
+        assert self.child is not None
+        return await self.child.call(_child_upload, self.jid, method, *args)
+
+    async def start(self, options: SessionOptions) -> bytes:
+        """See :meth:`UploadJob.start`."""
+        return await self._call("start", options)
+
+    async def step(self, i: int, fps: float, with_points: bool) -> SessionFrame | None:
+        """See :meth:`UploadJob.step`."""
+        return await self._call("step", i, fps, with_points)
+
+    async def end(self) -> tuple[bytes, dict[str, Any] | None]:
+        """See :meth:`UploadJob.end`."""
+        return await self._call("end")
+
+    async def close(self) -> None:
+        """Release the job (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._local is not None:
+            await self._call("close")
+            self._local = None
+        elif isinstance(self._host, ProcessHost):
+            await self._host.close_upload(self)
 
 
 class SessionHandle:
@@ -181,6 +330,13 @@ class ThreadHost:
         """Create a session."""
         session = await self.run(TrackingSession, self.model, options)
         return SessionHandle(self, sid, session)
+
+    async def open_upload(
+        self, jid: str, paths: list[Path], max_pixels: int
+    ) -> tuple[UploadHandle, int | None, float]:
+        """Open an upload's frames; returns the handle, frame count (or None) and fps (or 0)."""
+        job = await self.run(UploadJob, self.model, paths, max_pixels)
+        return UploadHandle(self, jid, job), job.n_total, job.video_fps
 
     def shutdown(self) -> None:
         """Nothing to stop: the pool belongs to the app."""
@@ -299,8 +455,8 @@ class ProcessHost:
         """Wait until every child has loaded the model."""
         await asyncio.gather(*(c.start() for c in self.children))
 
-    async def open(self, sid: str, options: SessionOptions) -> SessionHandle:
-        """Create a session in the least-loaded live child (replacing dead ones first)."""
+    async def _least_loaded(self) -> _Child:
+        """The live child holding the fewest sessions and uploads (dead ones replaced first)."""
         for i, c in enumerate(self.children):
             if not c.alive:
                 log.warning("compute process %d exited (%s); starting a new one", i,
@@ -309,7 +465,11 @@ class ProcessHost:
                 fresh = _Child(self._ctx, self._model_path)
                 self.children[i] = fresh
                 await fresh.start()
-        child = min(self.children, key=lambda c: c.n_sessions)
+        return min(self.children, key=lambda c: c.n_sessions)
+
+    async def open(self, sid: str, options: SessionOptions) -> SessionHandle:
+        """Create a session in the least-loaded live child."""
+        child = await self._least_loaded()
         child.n_sessions += 1
         try:
             await child.call(_child_open, sid, options)
@@ -317,6 +477,28 @@ class ProcessHost:
             child.n_sessions -= 1
             raise
         return SessionHandle(self, sid, None, child)
+
+    async def open_upload(
+        self, jid: str, paths: list[Path], max_pixels: int
+    ) -> tuple[UploadHandle, int | None, float]:
+        """Open an upload in the least-loaded child (it reads the saved files itself)."""
+        child = await self._least_loaded()
+        child.n_sessions += 1
+        try:
+            n_total, fps = await child.call(_child_upload_open, jid, paths, max_pixels)
+        except BaseException:
+            child.n_sessions -= 1
+            raise
+        return UploadHandle(self, jid, None, child), n_total, fps
+
+    async def close_upload(self, handle: UploadHandle) -> None:
+        """Drop an upload's state in its child."""
+        child = handle.child
+        assert child is not None
+        child.n_sessions -= 1
+        if child.alive:
+            await child.call(_child_upload, handle.jid, "close")
+            await child.call(_child_upload_drop, handle.jid)
 
     async def close(self, handle: SessionHandle) -> None:
         """Drop a session's state in its child."""
@@ -336,6 +518,7 @@ class ProcessHost:
 
 _MODEL: Any = None
 _SESSIONS: dict[str, TrackingSession] = {}
+_UPLOADS: dict[str, UploadJob] = {}
 
 
 def _child_main(conn: Any, model_path: Path | None) -> None:
@@ -389,3 +572,17 @@ def _child_track(sid: str, spec: FrameSpec, frame: Frame, with_points: bool) -> 
 def _child_close(sid: str) -> int:
     _SESSIONS.pop(sid, None)
     return len(_SESSIONS)
+
+
+def _child_upload_open(jid: str, paths: list[Path], max_pixels: int) -> tuple[int | None, float]:
+    job = UploadJob(_MODEL, paths, max_pixels)
+    _UPLOADS[jid] = job
+    return job.n_total, job.video_fps
+
+
+def _child_upload(jid: str, method: str, *args: Any) -> Any:
+    return getattr(_UPLOADS[jid], method)(*args)
+
+
+def _child_upload_drop(jid: str) -> None:
+    _UPLOADS.pop(jid, None)

@@ -58,6 +58,32 @@ def test_upload_video_gives_track_and_fba(app_factory):
     assert len(decode(base64.b64decode(done["fba_base64"]))) == 12
 
 
+def test_upload_runs_in_a_compute_process_like_in_a_thread(app_factory, clip_frames):
+    """With the default host the upload's decoding and tracking run in a compute process (not
+    beside the event loop); results are those of the thread host, bad images included."""
+    files = [("files", (f"{i}.jpg", cv2.imencode(".jpg", im)[1].tobytes(), "image/jpeg"))
+             for i, im in enumerate(clip_frames[:4])]  # fmt: skip
+    files.insert(2, ("files", ("bad.png", b"\x89PNG\r\n\x1a\n-broken", "image/png")))
+    opts = {"fps": 10, "points": True}
+
+    def run(**kw):
+        app = app_factory(**kw)
+        with TestClient(app) as c:
+            r = c.post("/v1/track/file", files=files, data={"options": json.dumps(opts)})
+            if kw.get("compute") == "process":  # the upload was counted and released there
+                assert sum(ch.n_sessions for ch in app.state.host.children) == 0
+        out = [x for x in _lines(r) if x["type"] != "progress"]
+        for x in out:
+            x.pop("track_ms", None)
+            x.pop("ms", None)
+        return out
+
+    got = run(compute="process", compute_processes=1)
+    assert [x["type"] for x in got] == ["frame", "frame", "error", "frame", "frame", "done"]
+    assert len(got[0]["points"]) == 113
+    assert got == run(compute="thread")
+
+
 def test_upload_images_with_one_bad_image(app_factory, clip_frames):
     files = [("files", (f"{i}.jpg", cv2.imencode(".jpg", im)[1].tobytes(), "image/jpeg"))
              for i, im in enumerate(clip_frames[:3])]  # fmt: skip
