@@ -84,6 +84,29 @@ def test_lossless_clip_matches_bare_tracker_and_fba_decodes(server, model, clip_
     }
 
 
+def test_client_upload_matches_facetrack_track(server, tmp_path):
+    """`facetrack-client upload` against the real server (tracked in a compute process):
+    the same per-frame parameters as `facetrack track`, and an .fba that decodes."""
+    n = 30
+    fba, jsonl = tmp_path / "up.fba", tmp_path / "up.jsonl"
+    out = subprocess.run(
+        [sys.executable, "-m", "client", "upload", str(clip_path()), "--url", server.http_url,
+         "--max-frames", str(n), "--fba", str(fba), "--jsonl", str(jsonl), "--quiet"],
+        cwd=REPO, capture_output=True, text=True, timeout=300, check=True,
+    )  # fmt: skip
+    assert json.loads(out.stdout) == {"frames": n, "fps": 25.0}
+    got = [json.loads(x) for x in jsonl.read_text().splitlines()]
+    track = tmp_path / "track.jsonl"
+    _facetrack("track", str(clip_path()), "--out", str(track), "--max-frames", str(n),
+               "--no-points")  # fmt: skip
+    ref = [json.loads(x) for x in track.read_text().splitlines()]
+    assert [g["seq"] for g in got] == list(range(n))
+    for g, want in zip(got, ref, strict=True):
+        assert (g["status"], g["pose"], g["action_units"]) == (
+            want["status"], want["pose"], want["action_units"])  # fmt: skip
+    assert len(decode(fba.read_bytes())) == n
+
+
 def test_image_folder_source(server, clip_frames, tmp_path):
     import cv2
 
