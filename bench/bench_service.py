@@ -4,7 +4,8 @@ Starts ``facetrack serve`` on a free port (as deployed: one uvicorn worker feedi
 process per CPU; ``--compute thread`` runs two uvicorn workers with a tracking thread each
 instead), then for each N runs N
 concurrent live-mode sessions, each sending the real clip resized to 640x480 as JPEG at
-25 fps for ``--seconds``; reports frames per second served, client round-trip latency
+25 fps for ``--seconds`` (all start together; their frame clocks are spread over one frame
+period as independent cameras' are, or aligned with ``--aligned``); reports frames per second served, client round-trip latency
 percentiles (send → reply), the server's own latency and the drops. In the same run it times
 the service's own per-frame function (``track_frame``: decode + track + FAPs + FBA) bare in one
 process on the same JPEGs, so the service's throughput is given as a ratio.
@@ -182,7 +183,9 @@ def start_server(workers: int, compute: str) -> tuple[subprocess.Popen, int]:
 STEADY_AFTER = 25
 
 
-async def one_session(url: str, jpegs: list[bytes], seconds: float, out: dict) -> None:
+async def one_session(
+    url: str, jpegs: list[bytes], seconds: float, out: dict, phase: float = 0.0
+) -> None:
     async with TrackClient(url, frame={"encoding": "jpeg"}, mode="live", fps=25,
                            outputs={"json": True, "fba": True}, max_reconnects=0) as c:  # fmt: skip
         server_lat: list[float] = []
@@ -202,7 +205,7 @@ async def one_session(url: str, jpegs: list[bytes], seconds: float, out: dict) -
                         steady_rtt.append((time.perf_counter() - sent_at[seq]) * 1000.0)
 
         rt = asyncio.create_task(recv())
-        t0 = time.perf_counter()
+        t0 = time.perf_counter() + phase
         i = 0
         while (now := time.perf_counter()) - t0 < seconds:
             due = t0 + i / 25.0
@@ -225,10 +228,15 @@ async def one_session(url: str, jpegs: list[bytes], seconds: float, out: dict) -
         out["dropped"] = out.get("dropped", 0) + end.n_dropped
 
 
-async def load(url: str, jpegs: list[bytes], n: int, seconds: float) -> dict:
+async def load(
+    url: str, jpegs: list[bytes], n: int, seconds: float, aligned: bool = False
+) -> dict:
+    """N sessions at once; each sends at 25 fps, their frame clocks spread over one frame
+    period (independent cameras), or all at the same instants with ``aligned``."""
     out: dict = {}
     t0 = time.perf_counter()
-    await asyncio.gather(*(one_session(url, jpegs, seconds, out) for _ in range(n)))
+    phases = [0.0 if aligned else k / (25.0 * n) for k in range(n)]
+    await asyncio.gather(*(one_session(url, jpegs, seconds, out, ph) for ph in phases))
     out["wall"] = time.perf_counter() - t0
     return out
 
@@ -237,6 +245,10 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sessions", type=int, nargs="+", default=[1, 4, 8, 16])
     ap.add_argument("--seconds", type=float, default=8.0)
+    ap.add_argument("--aligned", action="store_true",
+                    help="all sessions send at the same instants (worst case); default: their "
+                    "frame clocks are spread evenly over one 40 ms period, as independent "
+                    "cameras are")
     ap.add_argument("--workers", type=int, default=None,
                     help="uvicorn workers (default: 1 for process compute, 2 for thread)")
     ap.add_argument(
@@ -268,7 +280,7 @@ def main() -> int:
                 cpu0, own0 = tree_cpu_seconds(proc.pid), time.process_time()
                 loop0 = proc_cpu_seconds(proc.pid)
                 st0, _ = steal_fraction_since(None)
-                r = asyncio.run(load(url, jpegs, n, args.seconds))
+                r = asyncio.run(load(url, jpegs, n, args.seconds, args.aligned))
                 _, steal = steal_fraction_since(st0)
                 srv_cpu = (tree_cpu_seconds(proc.pid) - cpu0) / r["wall"]
                 loop_cpu = (proc_cpu_seconds(proc.pid) - loop0) / r["wall"]
@@ -291,6 +303,7 @@ def main() -> int:
         print()
         print(
             f"compute={compute}  workers={workers}  seconds={args.seconds:g}  "
+            f"{'aligned' if args.aligned else 'spread'} frame clocks  "
             f"bare={bare:.1f} fps  load average now {os.getloadavg()[0]:.2f}"
         )
         print(
