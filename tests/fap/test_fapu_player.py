@@ -145,3 +145,31 @@ def test_render_and_write(tmp_path, player):
     bg = render_mesh(player.neutral, player.wireframe.faces, background=np.zeros((50, 50, 3),
                                                                                np.uint8))
     assert bg.shape == (50, 50, 3)
+
+
+def test_faps_match_the_per_fap_definition(wfm):
+    """The vectorised mapping equals the definition FAP by FAP: the displacement of the
+    feature point (mean of its vertices) along the FAP's axis, signed, in its FAPU."""
+    from service.fap.fapu import load_feature_map
+
+    fm = load_feature_map()
+    n0 = np.asarray(wfm.vertices, dtype=np.float64)
+    fu = fapu_from_neutral(n0)
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        n1 = n0 + rng.normal(0, 0.02, n0.shape)
+        rx, ry, rz = rng.normal(0, 0.2, 3)
+        got = faps_from_model(n0, n1, rx, ry, rz, fu)
+        assert list(got) == list(MODEL_FAPS)
+        for f, value in got.items():
+            info = FAP_INFO[f]
+            if f in (Fap.HEAD_PITCH, Fap.HEAD_YAW, Fap.HEAD_ROLL):
+                angle = {Fap.HEAD_PITCH: rx, Fap.HEAD_YAW: ry, Fap.HEAD_ROLL: rz}[f]
+                want = angle / fu.au
+            else:
+                idx = list(fm.points[info.feature_point])
+                d = (n1[idx].mean(0) - n0[idx].mean(0))[info.axis]
+                want = info.sign * d / fu.of_fap(f)
+            assert abs(value - want) <= 0.5 + 1e-6, (f, value, want)
+    with pytest.raises(ValueError, match="not finite"):
+        faps_from_model(n0, n0 * np.nan, 0, 0, 0, fu)
