@@ -35,6 +35,10 @@ RUN if [ "$WITH_PLOTS" = 1 ]; then cp /wheels/requirements.txt /tmp/req.txt; \
 COPY app/ /app/
 RUN /opt/venv/bin/pip install --no-deps /app/facetrack-*.whl \
     && /opt/venv/bin/pip uninstall --yes pip setuptools
+# Compile the numba feature kernels once, here; each container copies them into its writable
+# cache (NUMBA_CACHE_DIR, a tmpfs) at start instead of compiling them (~3 s).
+RUN NUMBA_CACHE_DIR=/opt/numba-seed /opt/venv/bin/python3 -c \
+        "from service.core.features import warm_up; warm_up()"
 
 FROM python:3.11-slim
 LABEL org.facetrack.stage="runtime" \
@@ -47,12 +51,14 @@ RUN groupadd --system --gid 10001 facetrack \
     && mkdir -p /models /data /out \
     && chown facetrack:facetrack /models /out
 COPY --from=build /opt/venv /opt/venv
+COPY --from=build /opt/numba-seed /opt/numba-seed
 # Configuration is environment only (FACETRACK_* is read by the service's settings).
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     MPLCONFIGDIR=/tmp/matplotlib \
     NUMBA_CACHE_DIR=/tmp/numba-cache \
+    FACETRACK_NUMBA_CACHE_SEED=/opt/numba-seed \
     FACETRACK_DATA_DIR=/data \
     FACETRACK_MODEL_DIR=/models
 VOLUME ["/models"]

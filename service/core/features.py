@@ -14,12 +14,34 @@ L2-normalised, clipped, renormalised).
 
 from __future__ import annotations
 
+import os
+import shutil
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
+
+
+def _seed_kernel_cache() -> None:
+    """Copy prebuilt kernels into an empty ``NUMBA_CACHE_DIR`` (before numba is imported).
+
+    ``FACETRACK_NUMBA_CACHE_SEED`` names a read-only folder of kernels compiled when the
+    container image was built; the cache itself must be writable (numba refuses a read-only
+    one), so the first process of a container copies the seed into it (a tmpfs) and starts
+    without compiling (about 3 s less). A cache built for another CPU is simply recompiled.
+    """
+    seed, cache = os.environ.get("FACETRACK_NUMBA_CACHE_SEED"), os.environ.get("NUMBA_CACHE_DIR")
+    if seed and cache and os.path.isdir(seed) and not os.path.exists(cache):
+        try:
+            shutil.copytree(seed, cache)
+        except OSError:  # another process got there first, or no room: numba compiles
+            pass
+
+
+_seed_kernel_cache()
+
+from numba import njit  # noqa: E402  (after the cache is seeded)
 
 __all__ = [
     "FrameSpec",

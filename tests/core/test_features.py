@@ -84,3 +84,21 @@ def test_face_frame_pyramid_keeps_geometry():
     wsum = frame.sum()
     got = np.array([(xs * frame).sum() / wsum, (ys * frame).sum() / wsum])
     assert np.linalg.norm(got - expect) < 0.5
+
+
+def test_kernel_cache_is_seeded_from_a_prebuilt_folder(tmp_path):
+    """The image ships kernels compiled at build time: the first process copies them into
+    the (empty, writable) numba cache, and the kernels load from it."""
+    import os
+    import subprocess
+    import sys
+
+    seed, cache = tmp_path / "seed", tmp_path / "cache"
+    code = "from service.core.features import warm_up; warm_up()"
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(seed))
+    subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=300)
+    built = sorted(p.name for p in seed.rglob("*.nbi"))
+    assert built
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache), FACETRACK_NUMBA_CACHE_SEED=str(seed))
+    subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=300)
+    assert sorted(p.name for p in cache.rglob("*.nbi")) == built
