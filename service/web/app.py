@@ -79,6 +79,12 @@ def load_service_model(settings: WebSettings) -> Any:
     return ensure_model()
 
 
+def _model_file(settings: WebSettings) -> Path:
+    from service.core.model import default_model_path
+
+    return settings.model_path or default_model_path()
+
+
 class _Gate:
     """Per-process session count against ``max_sessions`` (a count, not a registry)."""
 
@@ -119,15 +125,33 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
         if settings.workers > 1:
             cv2.setNumThreads(1)  # one core per worker process; no nested thread pools
         pool = ThreadPoolExecutor(settings.compute_threads, thread_name_prefix="facetrack-track")
+        n_compute = compute_processes(settings)
+        # With the model file in place (`facetrack serve` builds it first) the compute
+        # processes load it while this process does: a faster cold start.
+        early = settings.compute == "process" and _model_file(settings).exists()
+        spawned = ProcessHost(settings.model_path, n_compute) if early else None
         loaded = model
         if loaded is None:
-            loaded = await asyncio.get_running_loop().run_in_executor(
-                pool, load_service_model, settings
-            )
+            try:
+                loaded = await asyncio.get_running_loop().run_in_executor(
+                    pool, load_service_model, settings
+                )
+            except BaseException:
+                if spawned is not None:
+                    spawned.shutdown()
+                raise
         host: ThreadHost | ProcessHost
         if settings.compute == "process":
-            host = ProcessHost(settings.model_path, compute_processes(settings))
-            await host.start()
+            host = spawned or ProcessHost(settings.model_path, n_compute)
+            try:
+                await host.start()
+            except ComputeLost:
+                if spawned is None:
+                    raise
+                # the file was outdated and has just been rebuilt: load it now
+                host.shutdown()
+                host = ProcessHost(settings.model_path, n_compute)
+                await host.start()
         else:
             host = ThreadHost(loaded, pool)
         app.state.model = loaded

@@ -528,12 +528,14 @@ def _child_main(conn: Any, model_path: Path | None) -> None:
 
     import cv2
 
-    from service.core.model import ensure_model, load_model
+    from service.core.model import default_model_path, load_model
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl+C reaches the whole group: the
     # parent shuts down and closes the channel, which ends this loop
     cv2.setNumThreads(1)
-    _MODEL = load_model(model_path) if model_path is not None else ensure_model()
+    # never build: the parent does that (a child that cannot load dies, and the parent's
+    # start() sees ComputeLost)
+    _MODEL = load_model(model_path if model_path is not None else default_model_path())
     while True:
         try:
             cid, fn, args = pickle.loads(conn.recv_bytes())
