@@ -24,6 +24,15 @@ def model_dir() -> Path:
     return Path(env) if env else (_REPO_ROOT / "models")
 
 
+#: File name of the default trained model inside :func:`model_dir`.
+DEFAULT_MODEL_NAME = "default.npz"
+
+
+def default_model_path(directory: Path | None = None) -> Path:
+    """Where the default model lives (``model_dir() / default.npz``)."""
+    return Path(directory or model_dir()) / DEFAULT_MODEL_NAME
+
+
 def candide_path() -> Path:
     """Path of the CANDIDE-3 ``.wfm`` model file inside the data directory."""
     return data_dir() / "candide3" / "candide3.wfm"

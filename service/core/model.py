@@ -41,7 +41,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 MODEL_FORMAT = 2
-DEFAULT_MODEL_NAME = "default.npz"
+DEFAULT_MODEL_NAME = settings.DEFAULT_MODEL_NAME
 
 
 class ModelFormatError(ValueError):
@@ -477,7 +477,7 @@ def _skin_model():
 
 def default_model_path(model_dir: Path | None = None) -> Path:
     """Where the default model lives (``settings.model_dir() / default.npz``)."""
-    return Path(model_dir or settings.model_dir()) / DEFAULT_MODEL_NAME
+    return settings.default_model_path(model_dir)
 
 
 def ensure_model(

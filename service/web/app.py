@@ -80,7 +80,7 @@ def load_service_model(settings: WebSettings) -> Any:
 
 
 def _model_file(settings: WebSettings) -> Path:
-    from service.core.model import default_model_path
+    from service.settings import default_model_path  # no numerical imports needed for this
 
     return settings.model_path or default_model_path()
 
@@ -126,41 +126,37 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
             cv2.setNumThreads(1)  # one core per worker process; no nested thread pools
         pool = ThreadPoolExecutor(settings.compute_threads, thread_name_prefix="facetrack-track")
         n_compute = compute_processes(settings)
-        # With the model file in place (`facetrack serve` builds it first) the compute
-        # processes load it while this process does: a faster cold start.
-        early = settings.compute == "process" and _model_file(settings).exists()
-        spawned = ProcessHost(settings.model_path, n_compute) if early else None
-        loaded = model
-        if loaded is None:
-            try:
-                loaded = await asyncio.get_running_loop().run_in_executor(
-                    pool, load_service_model, settings
-                )
-            except BaseException:
-                if spawned is not None:
-                    spawned.shutdown()
-                raise
+        loop = asyncio.get_running_loop()
         host: ThreadHost | ProcessHost
         if settings.compute == "process":
-            host = spawned or ProcessHost(settings.model_path, n_compute)
+            # The compute processes load the model themselves (they never build it); this
+            # process needs none, unless the file is missing and must be built first.
+            if model is None and not _model_file(settings).exists():
+                await loop.run_in_executor(pool, load_service_model, settings)
+            host = ProcessHost(settings.model_path, n_compute)
             try:
                 await host.start()
             except ComputeLost:
-                if spawned is None:
-                    raise
-                # the file was outdated and has just been rebuilt: load it now
                 host.shutdown()
+                if model is not None or settings.model_path is not None:
+                    raise
+                # an outdated default model: rebuilt here once, then loaded by the children
+                log.warning("compute processes could not load the model; rebuilding it")
+                await loop.run_in_executor(pool, load_service_model, settings)
                 host = ProcessHost(settings.model_path, n_compute)
                 await host.start()
         else:
+            loaded = model
+            if loaded is None:
+                loaded = await loop.run_in_executor(pool, load_service_model, settings)
             host = ThreadHost(loaded, pool)
-        app.state.model = loaded
+        app.state.ready = True
         app.state.pool = pool
         app.state.host = host
         try:
             yield
         finally:
-            app.state.model = None
+            app.state.ready = False
             host.shutdown()
             pool.shutdown(wait=True, cancel_futures=True)
 
@@ -174,7 +170,7 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
     app.state.settings = settings
     app.state.metrics = metrics
     app.state.gate = _Gate(settings.max_sessions)
-    app.state.model = None
+    app.state.ready = False
 
     @app.get("/healthz", tags=["health"])
     async def healthz() -> dict[str, str]:
@@ -183,9 +179,9 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
 
     @app.get("/readyz", tags=["health"])
     async def readyz() -> JSONResponse:
-        """Readiness: the model is loaded and a session slot is free."""
+        """Readiness: the model is loaded (by every compute process) and a session slot is free."""
         gate: _Gate = app.state.gate
-        ready = app.state.model is not None and gate.n_open < gate.limit
+        ready = app.state.ready and gate.n_open < gate.limit
         body = {"ready": ready, "sessions": gate.n_open, "max_sessions": gate.limit}
         return JSONResponse(body, status_code=200 if ready else 503)
 
