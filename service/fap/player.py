@@ -17,7 +17,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from ..core.candide import Wireframe, rotation_matrix
+from ..core.candide import Wireframe
+from ..core.face import project_points
 from .faps import FAP_INFO, Fap
 from .fapu import FapUnits, FeatureMap, fapu_from_neutral, load_feature_map
 from .fba import FapValues
@@ -152,8 +153,8 @@ def render_mesh(
     h, w = img.shape[:2]
     s = scale if scale is not None else 0.4 * h
     cx, cy = center if center is not None else (w / 2, h / 2)
-    xy = np.asarray(vertices, dtype=np.float64) @ rotation_matrix(*rotation)[:2].T
-    pts = np.column_stack([s * xy[:, 0] + cx, -s * xy[:, 1] + cy])  # weak perspective, y down
+    pose = np.array([*rotation, cx, cy, s], dtype=np.float64)
+    pts = project_points(np.asarray(vertices, dtype=np.float64), pose)  # the tracker's projection
     tri = np.round(pts[np.asarray(faces)] * 16).astype(np.int32)  # 4 fractional bits
     cv2.polylines(img, list(tri), True, color, 1, cv2.LINE_AA, shift=4)
     return img
