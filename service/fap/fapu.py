@@ -218,7 +218,7 @@ def faps_from_model(
     plan = _fap_plan(fm, tuple(int(f) for f in faps))
     if plan.n_vertices > n0.shape[0]:
         raise ValueError(f"the feature points need {plan.n_vertices} vertices, got {n0.shape[0]}")
-    # displacement of every feature point along its FAP's axis, one gather + one mean
+    # displacement of every feature point along its FAP's axis: one gather, one weighted sum
     d = n1 - n0
     disp = (d[plan.vertex_idx, plan.axis_idx] * plan.weights).sum(axis=1)
     unit = np.array([fapu.of(u) for u in plan.units]) if plan.units else np.zeros(0)
@@ -255,14 +255,13 @@ def _fap_plan(fm: FeatureMap, faps: tuple[int, ...]) -> _FapPlan:
     hit = _PLANS.get(key)
     if hit is not None and hit[0] is fm:
         return hit[1]
-    angles = {Fap.HEAD_PITCH: 0, Fap.HEAD_YAW: 1, Fap.HEAD_ROLL: 2}
     members = tuple(Fap(f) for f in faps)
     trans, rot, ang, vidx, axes, signs, units = [], [], [], [], [], [], []
     for pos, f in enumerate(members):
         info = FAP_INFO[f]
-        if f in angles:
+        if f in _ROTATION_FAPS:
             rot.append(pos)
-            ang.append(angles[f])
+            ang.append(_ROTATION_FAPS.index(f))  # 0/1/2 = rx/ry/rz
         elif info.axis >= 0 and info.feature_point in fm.points:
             trans.append(pos)
             vidx.append(list(fm.points[info.feature_point]))

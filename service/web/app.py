@@ -151,7 +151,6 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
                 loaded = await loop.run_in_executor(pool, load_service_model, settings)
             host = ThreadHost(loaded, pool)
         app.state.ready = True
-        app.state.pool = pool
         app.state.host = host
         try:
             yield

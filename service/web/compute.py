@@ -1,17 +1,17 @@
 """Where a worker's sessions live and their frames are computed, off the event loop.
 
-Two hosts with the same async interface (:class:`SessionHandle`):
+Two hosts with the same async interface (:class:`SessionHandle`, :class:`UploadHandle`):
 
-``thread`` (default)
+``process`` (default)
+    Each worker starts ``compute_processes`` compute child processes (spawned, each with its
+    own copy of the read-only model); a session or upload lives in the least-loaded one,
+    keyed by its id, from its start to its close. The event loop never waits for the GIL held
+    by tracking code; frames and results cross a socket pair (pickled, ~0.1 ms for a 640x480
+    JPEG), written and read by the event loop itself.
+``thread``
     The :class:`~service.session.TrackingSession` objects live in the worker process; frames
     run in a small thread pool. Cheapest hand-over, but the tracker's Python code and the
     event loop share the worker's GIL.
-``process``
-    Each worker starts ``compute_processes`` compute child processes (spawned, each with its
-    own copy of the read-only model); a session lives in one of them, keyed by session id,
-    from its hello to its close. The event loop never waits for the GIL held by tracking
-    code; frames and results cross a socket pair (pickled, ~0.1 ms for a 640x480 JPEG),
-    written and read by the event loop itself.
 
 Only numpy, OpenCV and the standard library are used in the compute functions; the child does
 not import FastAPI.
@@ -176,7 +176,6 @@ def frames_of(
                 yield FrameError(exc.code, f"{p.name}: {exc}")
 
     return stills(), len(images), 0.0
-
 
 
 class UploadJob:
@@ -467,46 +466,43 @@ class ProcessHost:
                 await fresh.start()
         return min(self.children, key=lambda c: c.n_sessions)
 
-    async def open(self, sid: str, options: SessionOptions) -> SessionHandle:
-        """Create a session in the least-loaded live child."""
+    async def _place(self, fn: Any, *args: Any) -> tuple[_Child, Any]:
+        """Create a session or upload with ``fn(*args)`` in the least-loaded child."""
         child = await self._least_loaded()
         child.n_sessions += 1
         try:
-            await child.call(_child_open, sid, options)
+            return child, await child.call(fn, *args)
         except BaseException:
             child.n_sessions -= 1
             raise
+
+    @staticmethod
+    async def _release(child: _Child | None, fn: Any, *args: Any) -> None:
+        """Uncount a session or upload and run ``fn(*args)`` to drop its state (if alive)."""
+        assert child is not None
+        child.n_sessions -= 1
+        if child.alive:
+            await child.call(fn, *args)
+
+    async def open(self, sid: str, options: SessionOptions) -> SessionHandle:
+        """Create a session in the least-loaded live child."""
+        child, _ = await self._place(_child_open, sid, options)
         return SessionHandle(self, sid, None, child)
 
     async def open_upload(
         self, jid: str, paths: list[Path], max_pixels: int
     ) -> tuple[UploadHandle, int | None, float]:
         """Open an upload in the least-loaded child (it reads the saved files itself)."""
-        child = await self._least_loaded()
-        child.n_sessions += 1
-        try:
-            n_total, fps = await child.call(_child_upload_open, jid, paths, max_pixels)
-        except BaseException:
-            child.n_sessions -= 1
-            raise
+        child, (n_total, fps) = await self._place(_child_upload_open, jid, paths, max_pixels)
         return UploadHandle(self, jid, None, child), n_total, fps
 
     async def close_upload(self, handle: UploadHandle) -> None:
-        """Drop an upload's state in its child."""
-        child = handle.child
-        assert child is not None
-        child.n_sessions -= 1
-        if child.alive:
-            await child.call(_child_upload, handle.jid, "close")
-            await child.call(_child_upload_drop, handle.jid)
+        """Release an upload's frame source and drop its state in its child."""
+        await self._release(handle.child, _child_upload_close, handle.jid)
 
     async def close(self, handle: SessionHandle) -> None:
         """Drop a session's state in its child."""
-        child = handle.child
-        assert child is not None
-        child.n_sessions -= 1
-        if child.alive:
-            await child.call(_child_close, handle.sid)
+        await self._release(handle.child, _child_close, handle.sid)
 
     def shutdown(self) -> None:
         """Stop the children (each exits when its channel closes)."""
@@ -525,8 +521,6 @@ def _child_main(conn: Any, model_path: Path | None) -> None:
     """Serve calls from the parent until it closes the channel."""
     global _MODEL
     import signal
-
-    import cv2
 
     from service.core.model import default_model_path, load_model
 
@@ -586,5 +580,7 @@ def _child_upload(jid: str, method: str, *args: Any) -> Any:
     return getattr(_UPLOADS[jid], method)(*args)
 
 
-def _child_upload_drop(jid: str) -> None:
-    _UPLOADS.pop(jid, None)
+def _child_upload_close(jid: str) -> None:
+    job = _UPLOADS.pop(jid, None)
+    if job is not None:
+        job.close()
