@@ -2,11 +2,11 @@
 
 Starts ``facetrack serve`` on a free port (as deployed: one uvicorn worker feeding one compute
 process per CPU; ``--compute thread`` runs two uvicorn workers with a tracking thread each
-instead), then for each N runs N
-concurrent live-mode sessions, each sending the real clip resized to 640x480 as JPEG at
-25 fps for ``--seconds`` (all start together; their frame clocks are spread over one frame
-period as independent cameras' are, or aligned with ``--aligned``); reports frames per second served, client round-trip latency
-percentiles (send → reply), the server's own latency and the drops. In the same run it times
+instead), then for each N runs N concurrent live-mode sessions, each sending the real clip
+resized to 640x480 as JPEG at 25 fps for ``--seconds`` (all start together; their frame
+clocks are spread over one frame period as independent cameras' are, or aligned with
+``--aligned``); reports frames per second served, client round-trip latency percentiles
+(send → reply), the server's own latency and the drops. In the same run it times
 the service's own per-frame function (``track_frame``: decode + track + FAPs + FBA) bare in one
 process on the same JPEGs, so the service's throughput is given as a ratio.
 
@@ -131,19 +131,22 @@ def steal_fraction_since(prev: tuple[int, int] | None) -> tuple[tuple[int, int],
     return now, (now[1] - prev[1]) / (now[0] - prev[0])
 
 
+def _ppid_and_cpu(pid: int) -> tuple[int, float]:
+    """Parent pid and user + system CPU seconds of one process (Linux /proc/PID/stat)."""
+    # after the command: state ppid ... utime(12) stime(13) (0-based from state)
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return int(fields[1]), (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def tree_cpu_seconds(root: int) -> float:
-    """User + system CPU seconds of process ``root`` and all its descendants (Linux /proc)."""
-    tick = os.sysconf("SC_CLK_TCK")
+    """User + system CPU seconds of process ``root`` and all its descendants."""
     stats: dict[int, tuple[int, float]] = {}
     for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        # after the command: state ppid ... utime(12) stime(13) (0-based from state)
-        stats[int(d.name)] = (int(fields[1]), (int(fields[11]) + int(fields[12])) / tick)
+        if d.name.isdigit():
+            try:
+                stats[int(d.name)] = _ppid_and_cpu(int(d.name))
+            except OSError:
+                continue
     total, todo = 0.0, [root]
     while todo:
         pid = todo.pop()
@@ -154,8 +157,7 @@ def tree_cpu_seconds(root: int) -> float:
 
 def proc_cpu_seconds(pid: int) -> float:
     """User + system CPU seconds of one process (the server's event-loop process)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return _ppid_and_cpu(pid)[1]
 
 
 def start_server(workers: int, compute: str) -> tuple[subprocess.Popen, int]:
