@@ -10,9 +10,11 @@ No web library is imported here: the session is a plain object over arrays, test
 
 from __future__ import annotations
 
+import io
+import pickle
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, is_dataclass
 from typing import Any
 
 import numpy as np
@@ -164,6 +166,29 @@ class TrackingSession:
         """Return the person calibration (JSON-ready), or ``None`` while there is none."""
         return self._tracker.calibration()
 
+    # -- moving a session between processes ------------------------------------------------
+
+    def export_state(self) -> bytes:
+        """The session's whole frame-to-frame state as bytes, without the shared model.
+
+        The trained model (and each of its fields) and the cached FAP feature map are written
+        as references, so the state is small (about 200 kB while following a face) and
+        :meth:`from_state` in another process, with its own copy of the same model, continues
+        the session exactly: the same FAPs and FBA bytes as if it had stayed. The service
+        moves a session to its detection process while it looks for a face and back after.
+        """
+        buf = io.BytesIO()
+        _StatePickler(buf, _shared_objects(self._tracker.model)).dump(self)
+        return buf.getvalue()
+
+    @classmethod
+    def from_state(cls, model: Any, state: bytes) -> TrackingSession:
+        """Rebuild a session from :meth:`export_state` over this process's ``model``."""
+        session = _StateUnpickler(io.BytesIO(state), _shared_objects(model)).load()
+        if not isinstance(session, cls):
+            raise TypeError("not a TrackingSession state")
+        return session
+
     # -- frames ---------------------------------------------------------------------------
 
     def track(self, image: NDArray[np.uint8], timestamp_ms: int) -> SessionFrame:
@@ -235,6 +260,42 @@ class TrackingSession:
             feature_map=self._fmap,
         )
         return {int(k): v for k, v in faps.items()}
+
+
+def _shared_objects(model: Any) -> dict[str, Any]:
+    """Read-only objects a session refers to but never owns: name → object."""
+    from service.fap.fapu import load_feature_map
+
+    shared: dict[str, Any] = {"model": model, "feature_map": load_feature_map()}
+    if is_dataclass(model):
+        for f in fields(model):
+            shared[f"model.{f.name}"] = getattr(model, f.name)
+    return shared
+
+
+class _StatePickler(pickle.Pickler):
+    """Pickles a session with the shared read-only objects as named references."""
+
+    def __init__(self, file: io.BytesIO, shared: dict[str, Any]) -> None:
+        super().__init__(file, protocol=pickle.HIGHEST_PROTOCOL)
+        # only containers and objects: small ints, None, True are shared by the interpreter
+        self._ids = {id(v): k for k, v in shared.items() if not isinstance(v, (int, float, bool,
+                                                                                 str, type(None)))}
+
+    def persistent_id(self, obj: Any) -> str | None:
+        return self._ids.get(id(obj))
+
+
+class _StateUnpickler(pickle.Unpickler):
+    def __init__(self, file: io.BytesIO, shared: dict[str, Any]) -> None:
+        super().__init__(file)
+        self._shared = shared
+
+    def persistent_load(self, pid: Any) -> Any:
+        try:
+            return self._shared[pid]
+        except KeyError:
+            raise pickle.UnpicklingError(f"unknown shared object {pid!r}") from None
 
 
 #: Stuffing at an aligned position (0x7F) followed by ``fba_object_plane_start_code``.

@@ -31,12 +31,13 @@ from fastapi.responses import JSONResponse, Response, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from starlette.websockets import WebSocketDisconnect
 
-from service.session import SessionFrame, SessionOptions
+from service.session import SessionOptions
 
 from .compute import (
     ComputeLost,
     Frame,
     ProcessHost,
+    ReplyOptions,
     SessionHandle,
     ThreadHost,
     UploadHandle,
@@ -54,11 +55,9 @@ from .protocol import (
     FbaOptions,
     FrameEncoding,
     FrameFlag,
-    FrameReply,
     Hello,
     Mode,
     Ready,
-    ResumeState,
     UploadDone,
     UploadProgress,
     unpack_frame,
@@ -102,6 +101,16 @@ class _Gate:
         self.n_open -= 1
 
 
+def _process_host(settings: WebSettings, n_compute: int) -> ProcessHost:
+    return ProcessHost(
+        settings.model_path,
+        n_compute,
+        n_detect=settings.detect_processes,
+        detect_nice=settings.detect_nice,
+        heavy_pixels=settings.heavy_pixels,
+    )
+
+
 def create_app(settings: WebSettings | None = None, *, model: Any = None) -> FastAPI:
     """Build the service.
 
@@ -133,7 +142,7 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
             # process needs none, unless the file is missing and must be built first.
             if model is None and not _model_file(settings).exists():
                 await loop.run_in_executor(pool, load_service_model, settings)
-            host = ProcessHost(settings.model_path, n_compute)
+            host = _process_host(settings, n_compute)
             try:
                 await host.start()
             except ComputeLost:
@@ -143,7 +152,7 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
                 # an outdated default model: rebuilt here once, then loaded by the children
                 log.warning("compute processes could not load the model; rebuilding it")
                 await loop.run_in_executor(pool, load_service_model, settings)
-                host = ProcessHost(settings.model_path, n_compute)
+                host = _process_host(settings, n_compute)
                 await host.start()
         else:
             loaded = model
@@ -398,7 +407,9 @@ class _Connection:
             hello.frame.encoding, hello.frame.width, hello.frame.height, self.settings.max_pixels
         )
         options = session_options(hello.fps, hello.fba, hello.calibration)
-        self.session = await self.host.open(uuid.uuid4().hex, options)
+        o = hello.outputs
+        reply = ReplyOptions(json_params=o.json_params, points=o.points, fap=o.fap, fba=o.fba)
+        self.session = await self.host.open(uuid.uuid4().hex, options, self.spec, reply)
         header = b""
         if hello.resume is not None:
             r = hello.resume
@@ -513,7 +524,7 @@ class _Connection:
                 )
                 continue
             try:
-                check_payload(self.spec, payload)
+                width, height = check_payload(self.spec, payload)
             except FrameError as exc:
                 await self._error(exc.code, str(exc), seq)
                 continue
@@ -521,7 +532,7 @@ class _Connection:
             if self.pending_reset:
                 flags |= FrameFlag.RESET
                 self.pending_reset = False
-            frame = Frame(seq, flags, ts, bytes(payload), t_recv)
+            frame = Frame(seq, flags, ts, bytes(payload), t_recv, width * height)
             if hello.mode is Mode.LOSSLESS:
                 await self._put(frame, worker)
             else:
@@ -548,7 +559,9 @@ class _Connection:
     async def _process_loop(self, hello: Hello) -> None:
         period = 1.0 / self.settings.max_fps if self.settings.max_fps > 0 else 0.0
         next_start = 0.0
-        mode = str(hello.mode)
+        m = self.metrics
+        frames_metric = m.frames.labels(mode=str(hello.mode))
+        want_fba = hello.outputs.fba
         while True:
             if period:  # the per-session frame-rate limit: live drops, lossless slows down
                 wait = next_start - time.perf_counter()
@@ -558,60 +571,36 @@ class _Connection:
             if frame is None:
                 return
             next_start = time.perf_counter() + period
-            assert self.session is not None and self.spec is not None
+            assert self.session is not None
             try:
-                out = await self.session.track(self.spec, frame, hello.outputs.points)
+                out = await self.session.track(frame)
             except FrameError as exc:
                 await self._error(exc.code, str(exc), frame.seq)
                 continue
             self.n_frames += 1
             self.last_seq = frame.seq
             self.last_ts_done = frame.timestamp_ms
-            m = self.metrics
-            m.frames.labels(mode=mode).inc()
+            frames_metric.inc()
             m.track_time.observe(out.track_ms / 1000.0)
             if out.reinit:
                 m.reinits.inc()
             latency_ms = (time.perf_counter() - frame.t_recv) * 1000.0
             m.latency.observe(latency_ms / 1000.0)
-            reply = self._reply(hello, frame, out.frame, latency_ms)
-            fba = out.frame.chunk if hello.outputs.fba else b""
-            await self._send(reply, fba)
-            cal = out.calibration
-            if cal is not None and cal != self.calibration:
-                self.calibration = cal
-                await self._send(CalibrationReply(calibration=cal).model_dump_json())
+            reply = self._reply(out.reply_json, latency_ms)
+            await self._send(reply, out.chunk if want_fba else b"")
+            if out.calibration is not None:
+                self.calibration = out.calibration
+                await self._send(CalibrationReply(calibration=out.calibration).model_dump_json())
 
-    def _reply(self, hello: Hello, frame: Frame, sf: SessionFrame, latency_ms: float) -> str:
-        r = sf.result
-        o = hello.outputs
-        d = r.to_json(with_points=o.points) if (o.json_params or o.points) else {}
-        reply = FrameReply(
-            seq=frame.seq,
-            timestamp_ms=frame.timestamp_ms,
-            status=str(r.status),
-            pose=d.get("pose") if o.json_params else None,  # type: ignore[arg-type]
-            action_units=d.get("action_units") if o.json_params else None,  # type: ignore[arg-type]
-            faps={str(k): v for k, v in sf.faps.items()} if (o.json_params or o.fap) else None,
-            error=d.get("error") if o.json_params else None,  # type: ignore[arg-type]
-            n_iters=r.n_iters if o.json_params else None,
-            converged=r.converged if o.json_params else None,
-            points=d.get("points") if o.points else None,  # type: ignore[arg-type]
-            track_ms=round(sf.track_ms, 3),
-            latency_ms=round(latency_ms, 3),
-            n_dropped=self.n_dropped,
-            fba_bytes=len(sf.chunk) if o.fba else 0,
-            fba_tail=sf.tail.hex() if o.fba else "",
-            intra=sf.intra,
-            resume=ResumeState(
-                session_id=self.session_id,
-                n_frames=self.n_frames,
-                n_dropped=self.n_dropped,
-                last_seq=self.last_seq,
-                last_timestamp_ms=self.last_ts_done,
-            ),
+    def _reply(self, reply_json: str, latency_ms: float) -> str:
+        """The frame reply: what the compute side rendered plus this connection's fields."""
+        ts = "null" if self.last_ts_done is None else str(self.last_ts_done)
+        return (
+            f'{reply_json},"latency_ms":{round(latency_ms, 3)!r},"n_dropped":{self.n_dropped},'
+            f'"resume":{{"session_id":{json.dumps(self.session_id)},"n_frames":{self.n_frames},'
+            f'"n_dropped":{self.n_dropped},"last_seq":{self.last_seq},'
+            f'"last_timestamp_ms":{ts}}}}}'
         )
-        return reply.model_dump_json(exclude_none=True)
 
 
 def session_options(

@@ -6,8 +6,13 @@ Two hosts with the same async interface (:class:`SessionHandle`, :class:`UploadH
     Each worker starts ``compute_processes`` compute child processes (spawned, each with its
     own copy of the read-only model); a session or upload lives in the least-loaded one,
     keyed by its id, from its start to its close. The event loop never waits for the GIL held
-    by tracking code; frames and results cross a socket pair (pickled, ~0.1 ms for a 640x480
-    JPEG), written and read by the event loop itself.
+    by tracking code; frames and results cross a socket pair as small pickled tuples of
+    bytes and numbers (the reply JSON is rendered where the frame was tracked), written and
+    read by the event loop itself. With ``detect_processes`` (default 1) one more compute
+    process, at a lower CPU priority, runs the expensive frames: a session moves there
+    (:meth:`TrackingSession.export_state`) while its tracker is looking for a face, or while
+    its frames are larger than ``heavy_pixels``, and back to its own process once it follows
+    a face again, so a detection never holds up the ordinary frames of other sessions.
 ``thread``
     The :class:`~service.session.TrackingSession` objects live in the worker process; frames
     run in a small thread pool. Cheapest hand-over, but the tracker's Python code and the
@@ -22,8 +27,11 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import itertools
+import json
 import logging
+import math
 import multiprocessing
+import os
 import pickle
 import socket
 import struct
@@ -32,11 +40,12 @@ from collections.abc import Iterator
 from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
 
+from service.core.types import AU_NAMES
 from service.session import SessionFrame, SessionOptions, TrackingSession
 
 from .frames import FrameError, FrameSpec, decode_payload
@@ -46,13 +55,18 @@ __all__ = [
     "IMAGE_SUFFIXES",
     "ComputeLost",
     "Frame",
+    "HostedSession",
     "ProcessHost",
+    "ReplyOptions",
+    "Served",
     "SessionHandle",
     "ThreadHost",
     "Tracked",
     "UploadHandle",
     "UploadJob",
+    "frame_reply_json",
     "frames_of",
+    "serve_frame",
     "track_frame",
 ]
 
@@ -68,6 +82,7 @@ class Frame:
     timestamp_ms: int
     payload: bytes
     t_recv: float
+    n_pixels: int = 0  # width x height from the image header (0: not known)
 
 
 @dataclass(frozen=True)
@@ -110,6 +125,111 @@ def track_frame(
         out = _slim(out)
     ms = (time.perf_counter() - t0) * 1000.0
     return Tracked(out, ms, session.n_reinits > n_reinits, session.calibration())
+
+
+@dataclass(frozen=True)
+class ReplyOptions:
+    """What a session's frame replies carry (the hello's ``outputs``)."""
+
+    json_params: bool = True
+    points: bool = False
+    fap: bool = False
+    fba: bool = True
+
+
+class Served(NamedTuple):
+    """One served frame as the event loop needs it (plain values: cheap to pickle).
+
+    ``reply_json`` is the frame reply's JSON object without the fields only the event loop
+    knows (``latency_ms``, ``n_dropped``, ``resume``) and without its closing brace; the event
+    loop appends them (:meth:`service.web.app._Connection` does). ``calibration`` is the
+    person calibration when it changed with this frame, else None. ``wants_detection``: the
+    tracker may run its face detector on the next frame (it has no face, or is about to
+    re-detect).
+    """
+
+    status: str
+    intra: bool
+    chunk: bytes
+    tail: bytes
+    track_ms: float
+    reinit: bool
+    calibration: dict[str, Any] | None
+    reply_json: str
+    wants_detection: bool
+
+
+class HostedSession:
+    """A session where it is computed: the TrackingSession and what its replies need."""
+
+    def __init__(
+        self, session: TrackingSession, spec: FrameSpec, reply: ReplyOptions,
+        calibration: dict[str, Any] | None,
+    ) -> None:  # fmt: skip
+        self.session = session
+        self.spec = spec
+        self.reply = reply
+        self.calibration = calibration  # the last one the client was told of (or gave)
+
+
+def _finite(v: float) -> float | None:
+    return v if math.isfinite(v) else None  # JSON has no NaN; pydantic writes null too
+
+
+def frame_reply_json(frame: Frame, sf: SessionFrame, track_ms: float, o: ReplyOptions) -> str:
+    """The :class:`~service.web.protocol.FrameReply` of a frame, open at its end.
+
+    Equal, once the event loop's fields are appended, to the pydantic model's
+    ``model_dump_json(exclude_none=True)`` (a test holds it to that), at a fraction of the
+    cost: plain dicts and ``json.dumps``.
+    """
+    r = sf.result
+    d: dict[str, Any] = {
+        "type": "frame", "seq": frame.seq, "timestamp_ms": frame.timestamp_ms,
+        "status": str(r.status),
+    }  # fmt: skip
+    if o.json_params:
+        p = r.pose
+        d["pose"] = {"rx": _finite(p.rx), "ry": _finite(p.ry), "rz": _finite(p.rz),
+                     "tx": _finite(p.tx), "ty": _finite(p.ty), "scale": _finite(p.scale)}
+        d["action_units"] = {
+            name: _finite(float(v)) for name, v in zip(AU_NAMES, r.action_units, strict=True)
+        }
+    if o.json_params or o.fap:
+        d["faps"] = {str(k): int(v) for k, v in sf.faps.items()}
+    if o.json_params:
+        err = float(r.error)
+        if math.isfinite(err):
+            d["error"] = err
+        d["n_iters"] = int(r.n_iters)
+        d["converged"] = bool(r.converged)
+    if o.points:
+        d["points"] = np.round(r.points, 2).tolist()
+    d["track_ms"] = round(track_ms, 3)
+    d["fba_bytes"] = len(sf.chunk) if o.fba else 0
+    d["fba_tail"] = sf.tail.hex() if o.fba else ""
+    d["intra"] = bool(sf.intra)
+    text = json.dumps(d, separators=(",", ":"), allow_nan=False)
+    return text[:-1]
+
+
+def serve_frame(h: HostedSession, frame: Frame) -> Served:
+    """Run :func:`track_frame` for a hosted session and render its reply (where it runs).
+
+    Raises
+    ------
+    FrameError
+        As :func:`track_frame`.
+    """
+    t = track_frame(h.session, h.spec, frame)
+    sf = t.frame
+    changed = None
+    if t.calibration is not None and t.calibration != h.calibration:
+        h.calibration = changed = t.calibration
+    return Served(
+        str(sf.result.status), bool(sf.intra), sf.chunk, sf.tail, t.track_ms, t.reinit,
+        changed, frame_reply_json(frame, sf, t.track_ms, h.reply), h.session.wants_colour,
+    )  # fmt: skip
 
 
 _NO_POINTS = np.zeros((0, 2))
@@ -261,26 +381,33 @@ class UploadHandle:
 
 
 class SessionHandle:
-    """One session in a host: the async face of a TrackingSession."""
+    """One session in a host: the async face of a TrackingSession.
+
+    In a :class:`ProcessHost` the session counts against its ``child`` (its home compute
+    process) from the hello to the close, but lives in the host's detection process while
+    its frames are expensive (see :meth:`ProcessHost.track`).
+    """
 
     def __init__(
         self,
         host: ThreadHost | ProcessHost,
         sid: str,
-        local: TrackingSession | None,
+        local: HostedSession | None,
         child: _Child | None = None,
     ):
         self._host = host
         self.sid = sid
         self._local = local
-        self.child = child  # ProcessHost: the compute process that holds the session
+        self.child = child  # ProcessHost: the home compute process (its session count)
+        self.where = child  # ProcessHost: the compute process holding the session now
+        self.wants_detection = True  # a new tracker looks for a face first
         self._closed = False
 
     async def _call(self, method: str, *args: Any) -> Any:
         if self._local is not None:
-            return getattr(self._local, method)(*args)
-        assert self.child is not None
-        return await self.child.call(_child_call, self.sid, method, *args)
+            return getattr(self._local.session, method)(*args)
+        assert self.where is not None
+        return await self.where.call(_child_call, self.sid, method, *args)
 
     async def header(self) -> bytes:
         """Start the FBA stream; returns the header chunk."""
@@ -290,6 +417,10 @@ class SessionHandle:
         """Continue a stream the client already holds (see ``TrackingSession.resume``)."""
         await self._call("resume")
 
+    async def force_intra(self) -> None:
+        """Code the next frame's FBA chunk as an intra frame (a new listener, a seek)."""
+        await self._call("force_intra")
+
     async def end(self) -> bytes:
         """Return the FBA end chunk."""
         return await self._call("end")
@@ -298,13 +429,17 @@ class SessionHandle:
         """Return the person calibration, or None."""
         return await self._call("calibration")
 
-    async def track(self, spec: FrameSpec, frame: Frame, with_points: bool = True) -> Tracked:
-        """Run :func:`track_frame` for this session off the event loop."""
+    async def track(self, frame: Frame) -> Served:
+        """Run :func:`serve_frame` for this session off the event loop.
+
+        A process host sends a frame over its ``heavy_pixels`` (``frame.n_pixels``) or one
+        its tracker may detect on to its detection process.
+        """
         if self._local is not None:
             assert isinstance(self._host, ThreadHost)
-            return await self._host.run(track_frame, self._local, spec, frame, with_points)
-        assert self.child is not None
-        return await self.child.call(_child_track, self.sid, spec, frame, with_points)
+            return await self._host.run(serve_frame, self._local, frame)
+        assert isinstance(self._host, ProcessHost)
+        return await self._host.track(self, frame)
 
     async def close(self) -> None:
         """Free the session's state."""
@@ -325,10 +460,13 @@ class ThreadHost:
         """Run ``fn(*args)`` in the pool."""
         return await asyncio.get_running_loop().run_in_executor(self.pool, fn, *args)
 
-    async def open(self, sid: str, options: SessionOptions) -> SessionHandle:
+    async def open(
+        self, sid: str, options: SessionOptions, spec: FrameSpec, reply: ReplyOptions
+    ) -> SessionHandle:
         """Create a session."""
         session = await self.run(TrackingSession, self.model, options)
-        return SessionHandle(self, sid, session)
+        cal = dict(options.calibration) if options.calibration else None
+        return SessionHandle(self, sid, HostedSession(session, spec, reply, cal))
 
     async def open_upload(
         self, jid: str, paths: list[Path], max_pixels: int
@@ -345,73 +483,105 @@ class ComputeLost(RuntimeError):
     """The compute process holding a session died; the session cannot go on there."""
 
 
+_LEN = struct.Struct("!i")
+
+
+class _Channel(asyncio.Protocol):
+    """The event loop's end of a child's socket pair: length-prefixed pickles both ways.
+
+    Results are parsed in ``data_received`` and handed to their futures at once (no reader
+    task, no awaits per result); requests go straight to the transport.
+    """
+
+    def __init__(self, child: _Child) -> None:
+        self.child = child
+        self.transport: asyncio.Transport | None = None
+        self._buf = bytearray()
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        assert isinstance(transport, asyncio.Transport)
+        self.transport = transport
+
+    def data_received(self, data: bytes) -> None:
+        buf = self._buf
+        buf += data
+        pos, end = 0, len(buf)
+        pending = self.child._pending
+        while end - pos >= 4:
+            (n,) = _LEN.unpack_from(buf, pos)
+            if end - pos - 4 < n:
+                break
+            cid, ok, value = pickle.loads(memoryview(buf)[pos + 4 : pos + 4 + n])
+            pos += 4 + n
+            fut = pending.get(cid)
+            if fut is not None and not fut.done():
+                if ok:
+                    fut.set_result(value)
+                else:
+                    fut.set_exception(value)
+        if pos:
+            del buf[:pos]
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self.child._lost()
+
+
 class _Child:
     """One spawned compute process and the length-prefixed pickle channel to it.
 
     Requests are written by the event loop (buffered, never blocking it) and results are
-    read by one reader task; no helper threads, so nothing in this process competes with the
-    event loop for the GIL. The framing (4-byte big-endian length, then a pickle) is the one
-    ``multiprocessing.connection.Connection`` uses, so the child uses a plain Connection.
+    parsed as they arrive (:class:`_Channel`); no helper threads, so nothing in this process
+    competes with the event loop for the GIL. The framing (4-byte big-endian length, then a
+    pickle) is the one ``multiprocessing.connection.Connection`` uses, so the child uses a
+    plain Connection. ``nice`` lowers the child's CPU priority (the detection process).
     """
 
-    def __init__(self, ctx: Any, model_path: Path | None) -> None:
+    def __init__(self, ctx: Any, model_path: Path | None, nice: int = 0) -> None:
         from multiprocessing.connection import Connection
 
         ours, theirs = socket.socketpair()
         conn = Connection(theirs.detach())
         self.proc = ctx.Process(
-            target=_child_main, args=(conn, model_path), name="facetrack-compute", daemon=True
-        )
+            target=_child_main, args=(conn, model_path, nice), name="facetrack-compute",
+            daemon=True,
+        )  # fmt: skip
         self.proc.start()
         conn.close()  # only the child holds its end now: its exit is our EOF
         self._sock = ours
         self._ids = itertools.count()
         self._pending: dict[int, asyncio.Future[Any]] = {}
-        self._writer: asyncio.StreamWriter | None = None
-        self._reader_task: asyncio.Task[None] | None = None
+        self._channel: _Channel | None = None
         self.n_sessions = 0
         self.alive = True
 
     async def start(self) -> None:
-        reader, self._writer = await asyncio.open_unix_connection(sock=self._sock)
-        self._reader_task = asyncio.create_task(self._read(reader))
+        loop = asyncio.get_running_loop()
+        _, self._channel = await loop.create_unix_connection(lambda: _Channel(self),
+                                                             sock=self._sock)
         await self.call(_child_ping)
+
+    def _lost(self) -> None:
+        self.alive = False
+        code = self.proc.exitcode
+        for fut in self._pending.values():
+            if not fut.done():
+                fut.set_exception(ComputeLost(f"the compute process exited ({code})"))
+        self._pending.clear()
 
     async def call(self, fn: Any, *args: Any) -> Any:
         """Run ``fn(*args)`` in the child; raises what it raised, or ComputeLost."""
-        if not self.alive or self._writer is None:
+        ch = self._channel
+        if not self.alive or ch is None or ch.transport is None or ch.transport.is_closing():
             raise ComputeLost("the compute process is gone")
         cid = next(self._ids)
         fut: asyncio.Future[Any] = asyncio.get_running_loop().create_future()
         self._pending[cid] = fut
         data = pickle.dumps((cid, fn, args), protocol=pickle.HIGHEST_PROTOCOL)
-        self._writer.writelines((struct.pack("!i", len(data)), data))
+        ch.transport.writelines((_LEN.pack(len(data)), data))
         try:
-            await self._writer.drain()
             return await fut
         finally:
             self._pending.pop(cid, None)
-
-    async def _read(self, reader: asyncio.StreamReader) -> None:
-        try:
-            while True:
-                (n,) = struct.unpack("!i", await reader.readexactly(4))
-                cid, ok, value = pickle.loads(await reader.readexactly(n))
-                fut = self._pending.get(cid)
-                if fut is not None and not fut.done():
-                    if ok:
-                        fut.set_result(value)
-                    else:
-                        fut.set_exception(value)
-        except (asyncio.IncompleteReadError, ConnectionError, OSError):
-            pass
-        finally:
-            self.alive = False
-            code = self.proc.exitcode
-            for fut in self._pending.values():
-                if not fut.done():
-                    fut.set_exception(ComputeLost(f"the compute process exited ({code})"))
-            self._pending.clear()
 
     def close(self, timeout: float = 5.0) -> None:
         self.alive = False
@@ -419,40 +589,60 @@ class _Child:
             # now, not at the loop's next turn (the join below blocks it): the child reads
             # EOF and exits
             self._sock.shutdown(socket.SHUT_RDWR)
-        if self._writer is not None:
-            self._writer.close()
+        ch = self._channel
+        if ch is not None and ch.transport is not None:
+            ch.transport.close()
         else:
             self._sock.close()
         self.proc.join(timeout)
         if self.proc.is_alive():
             self.proc.terminate()
             self.proc.join(1.0)
-        if self._reader_task is not None:
-            self._reader_task.cancel()
 
 
 class ProcessHost:
     """Sessions spread over ``n_processes`` spawned compute processes.
 
     Each child loads its own copy of the read-only model and runs one call at a time. A
-    session lives in one child for its whole life (its tracker state is there); a new session
-    goes to the child holding the fewest, so the cores share the work evenly however the
-    connections arrive (several uvicorn workers on one socket do not balance: the kernel
-    hands each connection to whichever worker wakes first). A child that dies takes its
-    sessions with it (they end with ``ComputeLost``; clients resume) and is replaced for the
-    next sessions.
+    session belongs to one child (its home) for its whole life; a new session goes to the
+    child holding the fewest, so the cores share the work evenly however the connections
+    arrive (several uvicorn workers on one socket do not balance: the kernel hands each
+    connection to whichever worker wakes first). A child that dies takes its sessions with
+    it (they end with ``ComputeLost``; clients resume) and is replaced for the next sessions.
+
+    With ``n_detect`` (0 or 1) one more child, at CPU priority ``detect_nice``, takes the
+    expensive frames: a session whose tracker looks for a face (the first frames, a lost
+    face, a re-detection) or whose frame is over ``heavy_pixels`` is moved there
+    (:meth:`TrackingSession.export_state`, ~0.5 ms) and back home once its frames are
+    ordinary again. The ordinary frames of every other session never wait behind a
+    detection (tens of ms at 640x480), and the kernel runs them before the detection
+    process whenever both want a core.
     """
 
-    def __init__(self, model_path: Path | None, n_processes: int = 1) -> None:
+    def __init__(
+        self,
+        model_path: Path | None,
+        n_processes: int = 1,
+        n_detect: int = 0,
+        detect_nice: int = 10,
+        heavy_pixels: int = 1 << 62,
+    ) -> None:
         if n_processes < 1:
             raise ValueError("n_processes must be at least 1")
+        if n_detect not in (0, 1):
+            raise ValueError("n_detect must be 0 or 1")
         self._ctx = multiprocessing.get_context("spawn")
         self._model_path = model_path
         self.children = [_Child(self._ctx, model_path) for _ in range(n_processes)]
+        self._detect_nice = detect_nice
+        self.detector = _Child(self._ctx, model_path, detect_nice) if n_detect else None
+        self.heavy_pixels = heavy_pixels
+        self.n_moves = 0
 
     async def start(self) -> None:
         """Wait until every child has loaded the model."""
-        await asyncio.gather(*(c.start() for c in self.children))
+        everyone = [*self.children, *([self.detector] if self.detector else [])]
+        await asyncio.gather(*(c.start() for c in everyone))
 
     async def _least_loaded(self) -> _Child:
         """The live child holding the fewest sessions and uploads (dead ones replaced first)."""
@@ -465,6 +655,16 @@ class ProcessHost:
                 self.children[i] = fresh
                 await fresh.start()
         return min(self.children, key=lambda c: c.n_sessions)
+
+    async def _detector(self) -> _Child:
+        assert self.detector is not None
+        if not self.detector.alive:
+            log.warning("detection process exited (%s); starting a new one",
+                        self.detector.proc.exitcode)
+            self.detector.close(0.1)
+            self.detector = _Child(self._ctx, self._model_path, self._detect_nice)
+            await self.detector.start()
+        return self.detector
 
     async def _place(self, fn: Any, *args: Any) -> tuple[_Child, Any]:
         """Create a session or upload with ``fn(*args)`` in the least-loaded child."""
@@ -484,10 +684,50 @@ class ProcessHost:
         if child.alive:
             await child.call(fn, *args)
 
-    async def open(self, sid: str, options: SessionOptions) -> SessionHandle:
+    async def open(
+        self, sid: str, options: SessionOptions, spec: FrameSpec, reply: ReplyOptions
+    ) -> SessionHandle:
         """Create a session in the least-loaded live child."""
-        child, _ = await self._place(_child_open, sid, options)
+        child, _ = await self._place(_child_open, sid, options, spec, reply)
         return SessionHandle(self, sid, None, child)
+
+    async def _move(self, h: SessionHandle, dst: _Child) -> None:
+        """Move a session's state from where it is to ``dst`` (raises ComputeLost)."""
+        assert h.where is not None
+        state = await h.where.call(_child_export, h.sid)
+        h.where = None
+        await dst.call(_child_import, h.sid, state)
+        h.where = dst
+        self.n_moves += 1
+
+    async def track(self, h: SessionHandle, frame: Frame) -> Served:
+        """Serve one frame where it belongs: the detection process for expensive frames.
+
+        A session moves to the detection process before a frame its tracker may detect on
+        (or a frame over ``heavy_pixels``) and home right after the frame that ends that,
+        so it is in the detection process only while its frames are expensive.
+        """
+        det = self.detector
+        if det is not None and (h.wants_detection or frame.n_pixels > self.heavy_pixels):
+            det = await self._detector()
+            if h.where is not det:
+                await self._move(h, det)
+        assert h.where is not None
+        out: Served = await h.where.call(_child_serve, h.sid, frame)
+        h.wants_detection = out.wants_detection
+        if h.where is self.detector and not out.wants_detection:
+            await self._go_home(h)
+        return out
+
+    async def _go_home(self, h: SessionHandle) -> None:
+        home = h.child
+        assert home is not None
+        if not home.alive:  # its home died meanwhile: a new home, the least loaded
+            home.n_sessions -= 1
+            home = await self._least_loaded()
+            home.n_sessions += 1
+            h.child = home
+        await self._move(h, home)
 
     async def open_upload(
         self, jid: str, paths: list[Path], max_pixels: int
@@ -501,23 +741,27 @@ class ProcessHost:
         await self._release(handle.child, _child_upload_close, handle.jid)
 
     async def close(self, handle: SessionHandle) -> None:
-        """Drop a session's state in its child."""
-        await self._release(handle.child, _child_close, handle.sid)
+        """Drop a session's state where it is and uncount it at home."""
+        assert handle.child is not None
+        handle.child.n_sessions -= 1
+        where = handle.where
+        if where is not None and where.alive:
+            await where.call(_child_close, handle.sid)
 
     def shutdown(self) -> None:
         """Stop the children (each exits when its channel closes)."""
-        for c in self.children:
+        for c in [*self.children, *([self.detector] if self.detector else [])]:
             c.close()
 
 
 # -- child process side (module state exists only in the compute child) ----------------------
 
 _MODEL: Any = None
-_SESSIONS: dict[str, TrackingSession] = {}
+_SESSIONS: dict[str, HostedSession] = {}
 _UPLOADS: dict[str, UploadJob] = {}
 
 
-def _child_main(conn: Any, model_path: Path | None) -> None:
+def _child_main(conn: Any, model_path: Path | None, nice: int = 0) -> None:
     """Serve calls from the parent until it closes the channel."""
     global _MODEL
     import signal
@@ -526,6 +770,8 @@ def _child_main(conn: Any, model_path: Path | None) -> None:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl+C reaches the whole group: the
     # parent shuts down and closes the channel, which ends this loop
+    if nice:
+        os.nice(nice)
     cv2.setNumThreads(1)
     # never build: the parent does that (a child that cannot load dies, and the parent's
     # start() sees ComputeLost)
@@ -553,16 +799,29 @@ def _child_ping() -> bool:
     return _MODEL is not None
 
 
-def _child_open(sid: str, options: SessionOptions) -> None:
-    _SESSIONS[sid] = TrackingSession(_MODEL, options)
+def _child_open(sid: str, options: SessionOptions, spec: FrameSpec, reply: ReplyOptions) -> None:
+    cal = dict(options.calibration) if options.calibration else None
+    _SESSIONS[sid] = HostedSession(TrackingSession(_MODEL, options), spec, reply, cal)
 
 
 def _child_call(sid: str, method: str, *args: Any) -> Any:
-    return getattr(_SESSIONS[sid], method)(*args)
+    return getattr(_SESSIONS[sid].session, method)(*args)
 
 
-def _child_track(sid: str, spec: FrameSpec, frame: Frame, with_points: bool) -> Tracked:
-    return track_frame(_SESSIONS[sid], spec, frame, with_points)
+def _child_serve(sid: str, frame: Frame) -> Served:
+    return serve_frame(_SESSIONS[sid], frame)
+
+
+def _child_export(sid: str) -> tuple[bytes, FrameSpec, ReplyOptions, dict[str, Any] | None]:
+    h = _SESSIONS.pop(sid)
+    return h.session.export_state(), h.spec, h.reply, h.calibration
+
+
+def _child_import(
+    sid: str, state: tuple[bytes, FrameSpec, ReplyOptions, dict[str, Any] | None]
+) -> None:
+    data, spec, reply, cal = state
+    _SESSIONS[sid] = HostedSession(TrackingSession.from_state(_MODEL, data), spec, reply, cal)
 
 
 def _child_close(sid: str) -> int:

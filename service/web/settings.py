@@ -56,6 +56,17 @@ class WebSettings:
     compute_threads : int
         Threads per worker process that run decode + track + encode off the event loop
         (``thread``).
+    detect_processes : int
+        ``process`` compute: 1 (default) starts one more compute process, at CPU priority
+        ``detect_nice``, for the expensive frames: a session moves there while its tracker
+        looks for a face (its first frames, a lost face) or while its frames exceed
+        ``heavy_pixels``, so a detection never delays other sessions' frames; 0: every frame
+        is computed in the session's own process.
+    detect_nice : int
+        Niceness added to the detection process (0-19; default 10).
+    heavy_pixels : int
+        Frames of more pixels than this (width x height) are computed in the detection
+        process (default 1,000,000: above 1280x720 = 921,600).
     max_upload_bytes : int
         Largest HTTP upload (all files together).
     max_upload_frames : int
@@ -81,6 +92,9 @@ class WebSettings:
     compute: str = "process"
     compute_processes: int = 0
     compute_threads: int = 1
+    detect_processes: int = 1
+    detect_nice: int = 10
+    heavy_pixels: int = 1_000_000
     max_upload_bytes: int = 512 * 1024 * 1024
     max_upload_frames: int = 100_000
     model_path: Path | None = None
@@ -101,6 +115,12 @@ class WebSettings:
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"FACETRACK_{name.upper()} must be at least 1")
+        if self.detect_processes not in (0, 1):
+            raise ValueError("FACETRACK_DETECT_PROCESSES must be 0 or 1")
+        if not 0 <= self.detect_nice <= 19:
+            raise ValueError("FACETRACK_DETECT_NICE must be 0-19")
+        if self.heavy_pixels < 1:
+            raise ValueError("FACETRACK_HEAVY_PIXELS must be at least 1")
         if self.compute_processes < 0:
             raise ValueError("FACETRACK_COMPUTE_PROCESSES must be 0 (one per CPU) or more")
         for name in ("idle_timeout_s", "send_timeout_s"):
