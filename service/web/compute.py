@@ -495,11 +495,10 @@ class _Channel(asyncio.Protocol):
 
     def __init__(self, child: _Child) -> None:
         self.child = child
-        self.transport: asyncio.Transport | None = None
+        self.transport: Any = None  # an asyncio.Transport (uvloop's does not subclass it)
         self._buf = bytearray()
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        assert isinstance(transport, asyncio.Transport)
         self.transport = transport
 
     def data_received(self, data: bytes) -> None:
@@ -707,15 +706,18 @@ class ProcessHost:
         (or a frame over ``heavy_pixels``) and home right after the frame that ends that,
         so it is in the detection process only while its frames are expensive.
         """
-        det = self.detector
-        if det is not None and (h.wants_detection or frame.n_pixels > self.heavy_pixels):
-            det = await self._detector()
-            if h.where is not det:
-                await self._move(h, det)
+        big = frame.n_pixels > self.heavy_pixels
+        if self.detector is not None:
+            if h.wants_detection or big:
+                det = await self._detector()
+                if h.where is not det:
+                    await self._move(h, det)
+            elif h.where is self.detector:  # after large frames, an ordinary one
+                await self._go_home(h)
         assert h.where is not None
         out: Served = await h.where.call(_child_serve, h.sid, frame)
         h.wants_detection = out.wants_detection
-        if h.where is self.detector and not out.wants_detection:
+        if h.where is self.detector and not (out.wants_detection or big):
             await self._go_home(h)
         return out
 

@@ -1,0 +1,176 @@
+"""The compute host: moving sessions between processes, replies rendered where frames are
+tracked, the detection process (fair compute)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from starlette.websockets import WebSocketDisconnect
+
+from service.session import SessionOptions, TrackingSession
+from service.web.compute import Frame, HostedSession, ReplyOptions, serve_frame, track_frame
+from service.web.frames import FrameSpec
+from service.web.protocol import CloseCode, FrameEncoding, FrameReply, ResumeState
+
+from .helpers import frame, open_session, recv_reply
+
+URL = "/v1/track"
+SPEC = FrameSpec(FrameEncoding.JPEG, None, None, 1 << 24)
+
+
+@pytest.mark.parametrize("move_at", [0, 3, 9])
+def test_session_state_moves_exactly(model, jpegs, move_at):
+    """A session rebuilt from its exported state (over the same shared model) continues
+    with the same FAPs and FBA bytes as the one that stayed; the model is not copied."""
+    stay = TrackingSession(model, SessionOptions(fps=25, intra_period=7))
+    stay.header()
+    moved = None
+    for i, jpeg in enumerate(jpegs[:16]):
+        if i == move_at:
+            state = stay.export_state()
+            assert len(state) < 1_000_000  # the model (2.7 MB of arrays) is a reference
+            moved = TrackingSession.from_state(model, state)
+            assert moved._tracker.model is model
+        a = track_frame(stay, SPEC, Frame(i, 0, i * 40, jpeg, 0.0))
+        if moved is not None:
+            b = track_frame(moved, SPEC, Frame(i, 0, i * 40, jpeg, 0.0))
+            assert (a.frame.chunk, a.frame.faps, a.frame.tail) == (
+                b.frame.chunk, b.frame.faps, b.frame.tail)
+            assert a.frame.result.status == b.frame.result.status
+    assert moved is not None and moved.end() == stay.end()
+
+
+def _pydantic_reply(fr: Frame, sf, track_ms: float, o: ReplyOptions) -> dict:
+    """The reply as the event loop built it before (FrameReply), as the oracle."""
+    r = sf.result
+    d = r.to_json(with_points=o.points) if (o.json_params or o.points) else {}
+    reply = FrameReply(
+        seq=fr.seq,
+        timestamp_ms=fr.timestamp_ms,
+        status=str(r.status),
+        pose=d.get("pose") if o.json_params else None,
+        action_units=d.get("action_units") if o.json_params else None,
+        faps={str(k): v for k, v in sf.faps.items()} if (o.json_params or o.fap) else None,
+        error=d.get("error") if o.json_params else None,
+        n_iters=r.n_iters if o.json_params else None,
+        converged=r.converged if o.json_params else None,
+        points=d.get("points") if o.points else None,
+        track_ms=round(track_ms, 3),
+        latency_ms=1.25,
+        n_dropped=3,
+        fba_bytes=len(sf.chunk) if o.fba else 0,
+        fba_tail=sf.tail.hex() if o.fba else "",
+        intra=sf.intra,
+        resume=ResumeState(session_id="s", n_frames=1, n_dropped=3, last_seq=fr.seq,
+                           last_timestamp_ms=fr.timestamp_ms),
+    )
+    return json.loads(reply.model_dump_json(exclude_none=True))
+
+
+@pytest.mark.parametrize(
+    "outputs",
+    [ReplyOptions(), ReplyOptions(points=True), ReplyOptions(json_params=False, fap=True),
+     ReplyOptions(json_params=False, fba=False)],
+)
+def test_rendered_reply_equals_the_protocol_model(model, jpegs, outputs):
+    """The compute side's JSON (plus the event loop's fields) equals FrameReply's, for a
+    frame without a face (NaN error) and tracked frames."""
+    import cv2
+
+    black = cv2.imencode(".jpg", np.zeros((480, 640, 3), np.uint8))[1].tobytes()
+    h = HostedSession(TrackingSession(model, SessionOptions(fps=25)), SPEC, outputs, None)
+    h.session.header()
+    for i, payload in enumerate([black, *jpegs[:4]]):
+        fr = Frame(i, 0, i * 40, payload, 0.0)
+        t = track_frame(h.session, SPEC, fr)
+        mine = json.loads(
+            serve_frame_reply_with(h, fr, t) + ',"latency_ms":1.25,"n_dropped":3,"resume":'
+            f'{{"session_id":"s","n_frames":1,"n_dropped":3,"last_seq":{i},'
+            f'"last_timestamp_ms":{i * 40}}}}}'
+        )
+        assert mine == _pydantic_reply(fr, t.frame, t.track_ms, outputs)
+
+
+def serve_frame_reply_with(h: HostedSession, fr: Frame, t) -> str:
+    from service.web.compute import frame_reply_json
+
+    return frame_reply_json(fr, t.frame, t.track_ms, h.reply)
+
+
+def test_serve_frame_reports_a_calibration_once(model, jpegs):
+    h = HostedSession(TrackingSession(model, SessionOptions(fps=25)), SPEC, ReplyOptions(), None)
+    h.session.header()
+    cals = [serve_frame(h, Frame(i, 0, i * 40, j, 0.0)).calibration for i, j in
+            enumerate(jpegs)]
+    assert sum(c is not None for c in cals) == 1  # the first fit calibrates, then it holds
+    assert cals[0] is None
+
+
+def _nice(pid: int) -> int:
+    return os.getpriority(os.PRIO_PROCESS, pid)
+
+
+def test_detection_frames_run_in_the_niced_detection_process(app_factory, jpegs):
+    """A session moves to the detection process for the frames its tracker detects on (the
+    first), and home after; the detection process runs at a lower CPU priority."""
+    app = app_factory(compute="process", compute_processes=1, detect_processes=1)
+    with TestClient(app) as c, c.websocket_connect(URL) as ws:
+        host = app.state.host
+        assert _nice(host.detector.proc.pid) - _nice(host.children[0].proc.pid) == 10
+        open_session(ws)
+        ws.send_bytes(frame(0, 0, jpegs[0]))
+        msg, _ = recv_reply(ws)
+        assert msg["status"] == "tracking"
+        assert host.n_moves == 2  # to the detection process and back
+        for i in range(1, 6):
+            ws.send_bytes(frame(i, i * 40, jpegs[i]))
+            assert recv_reply(ws)[0]["status"] == "tracking"
+        assert host.n_moves == 2  # followed at home
+        assert host.children[0].n_sessions == 1
+
+
+def test_large_frames_stay_in_the_detection_process(app_factory, jpegs):
+    app = app_factory(compute="process", compute_processes=1, detect_processes=1,
+                      heavy_pixels=400 * 300 - 1)  # the clip is 400x300
+    with TestClient(app) as c, c.websocket_connect(URL) as ws:
+        open_session(ws)
+        for i in range(4):
+            ws.send_bytes(frame(i, i * 40, jpegs[i]))
+            assert recv_reply(ws)[0]["type"] == "frame"
+        assert app.state.host.n_moves == 1  # moved there once, never back
+
+
+def test_lost_detection_process_closes_its_sessions_1011_and_is_replaced(app_factory, jpegs):
+    import cv2
+
+    black = cv2.imencode(".jpg", np.zeros((480, 640, 3), np.uint8))[1].tobytes()
+    app = app_factory(compute="process", compute_processes=1, detect_processes=1)
+    with TestClient(app) as c, c.websocket_connect(URL) as a, c.websocket_connect(URL) as b:
+        host = app.state.host
+        open_session(a)
+        open_session(b)
+        a.send_bytes(frame(0, 0, black))  # no face: a stays in the detection process
+        assert recv_reply(a)[0]["status"] == "detecting"
+        b.send_bytes(frame(0, 0, jpegs[0]))  # found: b is home again
+        assert recv_reply(b)[0]["status"] == "tracking"
+        victim = host.detector
+        os.kill(victim.proc.pid, signal.SIGKILL)
+        victim.proc.join(10)
+        time.sleep(0.2)
+        a.send_bytes(frame(1, 40, black))
+        with pytest.raises(WebSocketDisconnect) as exc:
+            recv_reply(a)
+        assert exc.value.code == CloseCode.INTERNAL_ERROR
+        b.send_bytes(frame(1, 40, jpegs[1]))
+        assert recv_reply(b)[0]["status"] == "tracking"
+        with c.websocket_connect(URL) as d:
+            open_session(d)
+            d.send_bytes(frame(0, 0, jpegs[2]))
+            assert recv_reply(d)[0]["status"] == "tracking"
+            assert host.detector is not victim and host.detector.alive
