@@ -67,6 +67,10 @@ class SessionFrame:
         (then the end code ``00 00 01 B1``, or a resumed stream).
     track_ms : float
         Track + FAP mapping + encode time, milliseconds.
+    clock : tuple of (int, float)
+        The stream clock after this chunk: ``(t0_ms, next_pts_ms)``, the ``timestamp_ms``
+        that is time 0 of the FBA stream and the decoder time of the next frame slot. A
+        resumed session continues it (:meth:`TrackingSession.resume`).
     """
 
     result: TrackResult
@@ -75,6 +79,7 @@ class SessionFrame:
     intra: bool
     tail: bytes
     track_ms: float
+    clock: tuple[int, float] = (0, 0.0)
 
 
 class TrackingSession:
@@ -118,6 +123,7 @@ class TrackingSession:
         self._faps: dict[int, int] = {}
         self._status: TrackStatus | None = None
         self._force_intra = False
+        self._t0_ms: int | None = None  # timestamp_ms of the stream's time 0
         self.n_frames = 0
         self.n_reinits = 0
         self.n_encoded = 0
@@ -127,9 +133,10 @@ class TrackingSession:
     def header(self) -> bytes:
         """Start the FBA stream; returns its header chunk (sent first)."""
         self._resuming = False
+        self._t0_ms = None
         return self._encoder.header()
 
-    def resume(self) -> None:
+    def resume(self, t0_ms: int | None = None, next_pts_ms: float | None = None) -> None:
         """Start the FBA stream as the continuation of a stream the client already holds.
 
         The client's file ends with a frame chunk followed by the ``tail`` byte of that frame
@@ -137,10 +144,21 @@ class TrackingSession:
         therefore starts directly with the plane start code of an intra frame (the stuffing
         byte a new stream would put before it is left out), so the appended file decodes as
         one stream.
+
+        Parameters
+        ----------
+        t0_ms, next_pts_ms : int and float, optional
+            The stream clock of the last frame the client holds (:attr:`SessionFrame.clock`),
+            so that frame times go on where they stopped. Without it the first resumed frame
+            takes the next slot and becomes the new time origin.
         """
         self._encoder.header()  # the client's file already has the header
         self._encoder.force_intra()
         self._resuming = True
+        self._t0_ms = None
+        if t0_ms is not None and next_pts_ms is not None:
+            self._t0_ms = int(t0_ms)
+            self._encoder.set_clock(next_pts_ms)
 
     def end(self) -> bytes:
         """Return the FBA end chunk (sent last)."""
@@ -197,25 +215,38 @@ class TrackingSession:
                 self._faps = faps
         else:
             self._faps = {}  # no face: the neutral face (all FAPs zero)
-        chunk = self._encoder.encode_frame(self._faps, force_intra=self._force_intra)
+        if self._t0_ms is None:  # time 0 of the stream: this frame, one slot after the last
+            self._t0_ms = int(timestamp_ms) - int(self._encoder.next_pts_ms)
+        chunk = self._encoder.encode_frame(
+            self._faps, force_intra=self._force_intra, pts_ms=timestamp_ms - self._t0_ms
+        )
         self._force_intra = False
         if self._resuming:
             if chunk[:5] != _STUFFED_PLANE_START:
                 raise RuntimeError("FBA encoder did not start the resumed stream intra")
             chunk = chunk[1:]
             self._resuming = False
-        recon = self._encoder.reconstruction
-        intra = bool(recon.is_intra) if recon is not None else False
+        intra = self._encoder.chunk_intra
         self.n_encoded += 1
         self.n_frames += 1
         ms = (time.perf_counter() - t0) * 1000.0
-        return SessionFrame(result, dict(self._faps), chunk, intra, self._encoder.tail(), ms)
+        clock = (self._t0_ms, self._encoder.next_pts_ms)
+        return SessionFrame(result, dict(self._faps), chunk, intra, self._encoder.tail(), ms, clock)
 
-    def _map_faps(self, result: TrackResult) -> dict[int, int] | None:
-        from service.fap.fapu import faps_from_model, fapu_from_neutral, load_feature_map
+    def fapu(self) -> dict[str, float]:
+        """FAPU of the neutral face the FAPs are measured on now (model units; AU radians).
 
-        if result.vertices.shape[0] == 0:
-            return None
+        The person's calibrated neutral face when there is one, else the population's mean
+        face with the shape units known so far.
+        """
+        from service.fap.faps import Fapu
+
+        fapu = self._ensure_neutral()
+        return {u: fapu.of(Fapu(u)) for u in ("IRISD", "ES", "ENS", "MNS", "MW", "AU")}
+
+    def _ensure_neutral(self) -> Any:
+        from service.fap.fapu import fapu_from_neutral, load_feature_map
+
         # the neutral face changes only when the calibration does (None: the population's
         # mean neutral face until then)
         key = self._tracker.calibration_key
@@ -229,6 +260,14 @@ class TrackingSession:
             self._neutral_key = key
             self._fmap = load_feature_map()
             self._fapu = fapu_from_neutral(self._neutral, self._fmap)
+        return self._fapu
+
+    def _map_faps(self, result: TrackResult) -> dict[int, int] | None:
+        from service.fap.fapu import faps_from_model
+
+        if result.vertices.shape[0] == 0:
+            return None
+        self._ensure_neutral()
         pose = result.pose
         faps = faps_from_model(
             self._neutral, result.vertices, pose.rx, pose.ry, pose.rz, self._fapu,

@@ -956,6 +956,8 @@ class FbaEncoder:
         self._n_p_seen = 0
         #: The decoder-side values of the last frame (None before the first frame).
         self.reconstruction: FbaFrame | None = None
+        #: Whether the last :meth:`encode_frame` chunk starts with an intra plane.
+        self.chunk_intra = False
 
     @property
     def n_frames(self) -> int:
@@ -1020,6 +1022,24 @@ class FbaEncoder:
         if not self._open:
             raise ValueError("no open stream: call header() first (and not after end())")
 
+    @property
+    def next_pts_ms(self) -> float:
+        """Decoder time (ms, unrounded) the next frame gets unless it is delayed (skip)."""
+        return self._state.next_pts
+
+    def set_clock(self, next_pts_ms: float) -> None:
+        """Continue the clock of a stream the receiver already holds (a resumed stream).
+
+        Parameters
+        ----------
+        next_pts_ms : float
+            The :attr:`next_pts_ms` of the encoder that coded the stream so far.
+        """
+        self._require_open()
+        if not next_pts_ms >= 0:
+            raise ValueError(f"next_pts_ms must be >= 0, got {next_pts_ms!r}")
+        self._state.next_pts = float(next_pts_ms)
+
     def encode_frame(
         self,
         faps: FapValues,
@@ -1028,6 +1048,7 @@ class FbaEncoder:
         viseme: Viseme | None = None,
         expression: Expression | None = None,
         n_skip: int = 0,
+        pts_ms: float | None = None,
     ) -> bytes:
         """Encode one frame and return the stream bytes completed by it.
 
@@ -1042,10 +1063,19 @@ class FbaEncoder:
             FAP 1 / FAP 2 (they must be in the mask); None keeps the previous value.
         n_skip : int
             ``number_of_frames_to_skip`` sent with this frame (delays the next frame).
+        pts_ms : float, optional
+            When this frame should be shown, ms from the stream's start (the stream clock).
+            When it lies ``g >= 2`` frame periods after :attr:`next_pts_ms` (dropped
+            frames, a slow sender, a pause), a repeat plane (the previous values, or this
+            frame's when there are none) carrying ``number_of_frames_to_skip = g - 2`` is
+            coded first, so that this frame decodes within half a period of ``pts_ms``.
+            Earlier than that: the frame takes the next slot (skips cannot be negative).
 
         Returns
         -------
         bytes
+            One plane, or two (repeat + frame) when the clock asked for a repeat. When the
+            frame is intra the repeat is intra too, so the chunk starts with an intra plane.
         """
         self._require_open()
         opts, st = self.options, self._state
@@ -1084,6 +1114,38 @@ class FbaEncoder:
             expression.defbit if expression is not None else st.expression_def,
         )
         intra = force_intra or self._force or self._since_intra >= opts.intra_period
+        repeat = b""
+        starts_intra = False
+        if pts_ms is not None:
+            period = 1000.0 / opts.frame_rate
+            gap = round((pts_ms - st.next_pts) / period)
+            if gap >= 1:
+                # the repeat plane takes one slot and skips gap - 1 more
+                have_prev = st.n_intra > 0
+                repeat = self._encode_plane(
+                    list(st.prev) if have_prev else targets,
+                    list(st.ve_prev) if have_prev else ve,
+                    (st.viseme_def, st.init_face, st.expression_def) if have_prev else defbits,
+                    min(gap - 1, 100000),
+                    intra,
+                )
+                starts_intra = bool(self.reconstruction and self.reconstruction.is_intra)
+        chunk = repeat + self._encode_plane(targets, ve, defbits, n_skip, intra)
+        if not repeat:
+            starts_intra = bool(self.reconstruction and self.reconstruction.is_intra)
+        self.chunk_intra = starts_intra
+        return chunk
+
+    def _encode_plane(
+        self,
+        targets: list[int],
+        ve: list[int],
+        defbits: tuple[int, int, int],
+        n_skip: int,
+        intra: bool,
+    ) -> bytes:
+        """Code one ``fba_object_plane`` and return the stream bytes it completes."""
+        opts = self.options
         frame: _FrameBits | None = None
         if not intra:
             frame = self._p_frame(targets, ve, defbits, n_skip)

@@ -41,8 +41,9 @@ from .compute import (
     ThreadHost,
     UploadHandle,
 )
-from .frames import FrameError, FrameSpec, check_payload
+from .frames import FrameError, FrameSpec, check_payload, image_size
 from .metrics import CONTENT_TYPE_LATEST, Metrics
+from .origins import OriginGuard
 from .protocol import (
     PROTOCOL_VERSION,
     CalibrationReply,
@@ -63,6 +64,7 @@ from .protocol import (
     UploadProgress,
     unpack_frame,
 )
+from .rooms import Publication, PublisherInfo, RoomHub, serve_watcher
 from .settings import WebSettings, compute_processes, settings_from_env
 
 __all__ = ["create_app", "app_factory", "load_service_model"]
@@ -150,12 +152,21 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
             if loaded is None:
                 loaded = await loop.run_in_executor(pool, load_service_model, settings)
             host = ThreadHost(loaded, pool)
+        relay = None
+        if settings.rooms_redis_url:
+            from .relay import RedisRelay
+
+            relay = RedisRelay(settings.rooms_redis_url, app.state.rooms, settings)
+            await relay.start()
+            app.state.rooms.relay = relay
         app.state.ready = True
         app.state.host = host
         try:
             yield
         finally:
             app.state.ready = False
+            if relay is not None:
+                await relay.stop()
             host.shutdown()
             pool.shutdown(wait=True, cancel_futures=True)
 
@@ -169,7 +180,9 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
     app.state.settings = settings
     app.state.metrics = metrics
     app.state.gate = _Gate(settings.max_sessions)
+    app.state.rooms = RoomHub(settings.max_watcher_queue)
     app.state.ready = False
+    app.add_middleware(OriginGuard, allowed=settings.allowed_origins)
 
     @app.get("/healthz", tags=["health"])
     async def healthz() -> dict[str, str]:
@@ -193,6 +206,11 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
     async def track_ws(ws: WebSocket) -> None:
         await ws.accept()
         await _Connection(ws, app).run()
+
+    @app.websocket("/v1/rooms/{room}")
+    async def room_ws(ws: WebSocket, room: str) -> None:
+        await ws.accept()
+        await serve_watcher(ws, room, app.state.rooms, settings, metrics)
 
     @app.post(
         "/v1/track/file",
@@ -252,6 +270,10 @@ class _Connection:
         self.metrics: Metrics = app.state.metrics
         self.gate: _Gate = app.state.gate
         self.host: ThreadHost | ProcessHost = app.state.host
+        self.rooms: RoomHub = app.state.rooms
+        self.pub: Publication | None = None  # the room this session publishes to
+        self.room_claim: str | None = None
+        self.room_splice_first = False  # a resumed stream's first chunk has no stuffing byte
         self.send_lock = asyncio.Lock()
         self.session: SessionHandle | None = None
         self.hello: Hello | None = None
@@ -313,6 +335,10 @@ class _Connection:
             log.exception("session %s failed", self.session_id)
             await self._close(CloseCode.INTERNAL_ERROR, "internal error")
         finally:
+            if self.pub is not None:
+                self.pub.leave()  # watchers get the end chunk and close 1000
+            elif self.room_claim is not None:
+                self.rooms.release(self.room_claim, self.session_id)
             if self.session is not None:
                 with contextlib.suppress(Exception):
                     await asyncio.shield(self.session.close())
@@ -321,6 +347,13 @@ class _Connection:
 
     async def _serve(self) -> None:
         hello = await self._receive_hello()
+        self.session_id = hello.resume.session_id if hello.resume is not None else uuid.uuid4().hex
+        if hello.room is not None:
+            if not await self.rooms.claim(hello.room, self.session_id):
+                await self._refuse(
+                    CloseCode.ROOM_BUSY, f"room {hello.room} already has a publisher", "room_busy"
+                )
+            self.room_claim = hello.room
         if not self.gate.try_enter():
             self.metrics.sessions_refused.labels(reason="busy").inc()
             raise _Closed(CloseCode.TRY_AGAIN_LATER, f"server has {self.gate.limit} sessions")
@@ -402,11 +435,10 @@ class _Connection:
         header = b""
         if hello.resume is not None:
             r = hello.resume
-            self.session_id = r.session_id
             self.n_frames, self.n_dropped, self.last_seq = r.n_frames, r.n_dropped, r.last_seq
-            await self.session.resume()  # no header; the first chunk continues the client's file
+            # no header; the first chunk continues the client's file and its stream clock
+            await self.session.resume(r.fba_t0_ms, r.fba_next_pts_ms)
         else:
-            self.session_id = uuid.uuid4().hex
             header = await self.session.header()
         self.calibration = dict(hello.calibration) if hello.calibration else None
         fba = header if hello.outputs.fba else b""
@@ -422,6 +454,12 @@ class _Connection:
             idle_timeout_s=self.settings.idle_timeout_s,
         )
         await self._send(ready.model_dump_json(), fba)
+        if hello.room is not None:
+            fps = max(1, round(hello.fps * 16)) / 16  # what the stream codes
+            info = PublisherInfo(hello.room, self.session_id, fps, await self.session.fapu())
+            self.pub = self.rooms.publish(info)
+            self.room_claim = None
+            self.room_splice_first = hello.resume is not None
 
     async def _stream(self, hello: Hello) -> None:
         worker = asyncio.create_task(self._process_loop(hello))
@@ -559,8 +597,14 @@ class _Connection:
                 return
             next_start = time.perf_counter() + period
             assert self.session is not None and self.spec is not None
+            pub = self.pub
+            with_points = hello.outputs.points
+            if pub is not None:
+                if pub.take_intra_request():  # a watcher joined: start it at an intra frame
+                    frame.flags |= FrameFlag.INTRA
+                with_points = with_points or pub.needs_snapshot
             try:
-                out = await self.session.track(self.spec, frame, hello.outputs.points)
+                out = await self.session.track(self.spec, frame, with_points)
             except FrameError as exc:
                 await self._error(exc.code, str(exc), frame.seq)
                 continue
@@ -577,10 +621,42 @@ class _Connection:
             reply = self._reply(hello, frame, out.frame, latency_ms)
             fba = out.frame.chunk if hello.outputs.fba else b""
             await self._send(reply, fba)
+            if pub is not None:
+                self._publish(pub, frame, out.frame)
             cal = out.calibration
             if cal is not None and cal != self.calibration:
                 self.calibration = cal
                 await self._send(CalibrationReply(calibration=cal).model_dump_json())
+
+    def _publish(self, pub: Publication, frame: Frame, sf: SessionFrame) -> None:
+        """Hand one frame to the room (never waits; see service.web.rooms)."""
+        chunk = sf.chunk
+        if self.room_splice_first:  # the room splices at byte 1 of an intra chunk
+            chunk = b"\x7f" + chunk
+            self.room_splice_first = False
+        status = str(sf.result.status)
+        meta = {"seq": frame.seq, "timestamp_ms": frame.timestamp_ms, "status": status}
+        pub.frame(meta, chunk, sf.intra, sf.tail)
+        points = sf.result.points
+        if (
+            pub.needs_snapshot
+            and status == "tracking"
+            and self.spec is not None
+            and self.spec.encoding is FrameEncoding.JPEG
+            and points.shape[0] > 0
+        ):
+            width, height = image_size(FrameEncoding.JPEG, frame.payload)
+            pub.snapshot(
+                json.dumps(
+                    {
+                        "type": "snapshot",
+                        "jpeg_base64": base64.b64encode(frame.payload).decode("ascii"),
+                        "width": width,
+                        "height": height,
+                        "points": [[round(x, 2), round(y, 2)] for x, y in points.tolist()],
+                    }
+                )
+            )
 
     def _reply(self, hello: Hello, frame: Frame, sf: SessionFrame, latency_ms: float) -> str:
         r = sf.result
@@ -609,6 +685,8 @@ class _Connection:
                 n_dropped=self.n_dropped,
                 last_seq=self.last_seq,
                 last_timestamp_ms=self.last_ts_done,
+                fba_t0_ms=sf.clock[0],
+                fba_next_pts_ms=sf.clock[1],
             ),
         )
         return reply.model_dump_json(exclude_none=True)

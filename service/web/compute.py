@@ -286,9 +286,13 @@ class SessionHandle:
         """Start the FBA stream; returns the header chunk."""
         return await self._call("header")
 
-    async def resume(self) -> None:
+    async def resume(self, t0_ms: int | None = None, next_pts_ms: float | None = None) -> None:
         """Continue a stream the client already holds (see ``TrackingSession.resume``)."""
-        await self._call("resume")
+        await self._call("resume", t0_ms, next_pts_ms)
+
+    async def fapu(self) -> dict[str, float]:
+        """FAPU of the session's neutral face now (see ``TrackingSession.fapu``)."""
+        return await self._call("fapu")
 
     async def end(self) -> bytes:
         """Return the FBA end chunk."""

@@ -72,6 +72,23 @@ class Metrics:
             registry=r,
         )
         self.uploads = Counter("facetrack_uploads", "HTTP uploads tracked.", registry=r)
+        self.watchers_active = Gauge(
+            "facetrack_room_watchers_active",
+            "Open room watcher WebSockets.",
+            registry=r,
+            multiprocess_mode="livesum",
+        )
+        self.watchers_refused = Counter(
+            "facetrack_room_watchers_refused",
+            "Watchers refused or closed early.",
+            ["reason"],
+            registry=r,
+        )
+        self.watcher_drops = Counter(
+            "facetrack_room_watcher_frames_dropped",
+            "Room frames not sent to a slow watcher (it restarts at an intra frame).",
+            registry=r,
+        )
 
     def render(self) -> bytes:
         """Render all metrics as exposition text (all workers when multiprocess)."""

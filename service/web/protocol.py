@@ -53,6 +53,13 @@ __all__ = [
     "EndReply",
     "UploadProgress",
     "UploadDone",
+    "ROOM_PATTERN",
+    "Watch",
+    "RoomState",
+    "RoomPublisher",
+    "RoomSnapshot",
+    "RoomFrame",
+    "RoomEnd",
     "pack_frame",
     "unpack_frame",
     "schemas",
@@ -89,6 +96,7 @@ class CloseCode(IntEnum):
     FRAME_BEFORE_HELLO = 4003  # a binary message came before the hello
     IDLE_TIMEOUT = 4008  # nothing received for ``idle_timeout_s``
     NOT_READING = 4009  # the client did not read replies for ``send_timeout_s``
+    ROOM_BUSY = 4010  # hello.room already has a publisher
 
 
 class ErrorCode(StrEnum):
@@ -191,6 +199,19 @@ class ResumeState(_Model):
     n_dropped: int = Field(ge=0, description="Frames dropped so far.")
     last_seq: int = Field(ge=-1, description="seq of the last processed frame (-1: none).")
     last_timestamp_ms: int | None = Field(default=None, description="Timestamp of that frame.")
+    fba_t0_ms: int | None = Field(
+        default=None, description="Stream clock: the timestamp_ms that is time 0 of the FBA stream."
+    )
+    fba_next_pts_ms: float | None = Field(
+        default=None,
+        ge=0,
+        description="Stream clock: the decoder time (ms) of the next frame slot after that frame.",
+    )
+
+
+#: A room name: 1-64 of ``[A-Za-z0-9_-]``.
+ROOM_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
+RoomName = Annotated[str, Field(pattern=ROOM_PATTERN)]
 
 
 class Hello(_Model):
@@ -208,6 +229,10 @@ class Hello(_Model):
         default=None, description="A saved person calibration (from CalibrationReply)."
     )
     resume: ResumeState | None = Field(default=None, description="Resume a dropped session.")
+    room: RoomName | None = Field(
+        default=None,
+        description="Publish this session's FBA stream to the room (watchers: /v1/rooms/{room}).",
+    )
 
 
 class Control(_Model):
@@ -306,6 +331,76 @@ class UploadDone(_Model):
     calibration: dict[str, Any] | None = None
 
 
+class Watch(_Model):
+    """First message of a watcher on ``/v1/rooms/{room}`` (text, JSON)."""
+
+    type: Literal["watch"] = "watch"
+    protocol: int = Field(default=PROTOCOL_VERSION, description="Protocol version (1).")
+    api_key: str | None = Field(default=None, description="Required when the server has keys.")
+
+
+class RoomState(_Model):
+    """Sent to a watcher right after its watch message."""
+
+    type: Literal["room"] = "room"
+    room: str
+    state: Literal["waiting", "live"] = Field(
+        description="``live``: a publisher is streaming (its ``publisher`` message follows)."
+    )
+
+
+class RoomPublisher(_Model):
+    """A publisher is live in the room; the FBA stream header follows (binary)."""
+
+    type: Literal["publisher"] = "publisher"
+    room: str
+    session_id: str
+    fps: float = Field(description="The stream's frame rate (the publisher's hello).")
+    fapu: dict[str, float] = Field(
+        description="FAPU of the publisher's neutral face (IRISD, ES, ENS, MNS, MW in CANDIDE-3 "
+        "model units; AU in radians)."
+    )
+    fba_header_bytes: int = Field(description="Length of the binary header that follows.")
+
+
+class RoomSnapshot(_Model):
+    """One JPEG frame of the publisher while tracking, with the mesh on it (sent once)."""
+
+    type: Literal["snapshot"] = "snapshot"
+    jpeg_base64: str
+    width: int
+    height: int
+    points: list[list[float]] = Field(
+        description="The 113 CANDIDE-3 vertices projected into the image, pixels (x, y)."
+    )
+
+
+class RoomFrame(_Model):
+    """One frame of the publisher; its FBA chunk follows (binary, ``fba_bytes`` long)."""
+
+    type: Literal["frame"] = "frame"
+    seq: int
+    timestamp_ms: int
+    status: str
+    fba_bytes: int
+    intra: bool = Field(description="The chunk starts with an intra plane.")
+    fba_tail: str = Field(
+        description="Hex of the byte that closes the watcher's stream after this chunk "
+        "(as FrameReply.fba_tail): decode a frame as soon as its chunk is in."
+    )
+
+
+class RoomEnd(_Model):
+    """The publisher left; the FBA end chunk follows (binary), then close 1000."""
+
+    type: Literal["end"] = "end"
+    room: str
+    fba_bytes: int
+    n_dropped: int = Field(
+        default=0, description="Frames this watcher missed because it read too slowly."
+    )
+
+
 def pack_frame(seq: int, timestamp_ms: int, payload: bytes, flags: int = 0) -> bytes:
     """Build one binary frame message.
 
@@ -362,6 +457,12 @@ def schemas() -> dict[str, dict[str, Any]]:
         EndReply,
         UploadProgress,
         UploadDone,
+        Watch,
+        RoomState,
+        RoomPublisher,
+        RoomSnapshot,
+        RoomFrame,
+        RoomEnd,
     ]
     return {m.__name__: m.model_json_schema(by_alias=True) for m in models}
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -67,6 +68,20 @@ class WebSettings:
         feeding the compute processes; more only with ``thread`` compute).
     host, port : str, int
         Where ``facetrack serve`` listens.
+    max_watchers : int
+        Room watchers (``/v1/rooms/{room}``) per worker process; more get close 1013.
+    max_watcher_queue : int
+        Frames queued for one watcher before it counts as too slow: its queued frames are
+        dropped and it restarts at the next intra frame.
+    allowed_origins : frozenset of str
+        Browser Origins (``scheme://host[:port]``, comma separated) allowed to open WebSockets
+        and make CORS requests; empty: any. Requests without an Origin header and from the
+        service's own origin are always allowed.
+    rooms_redis_url : str or None
+        ``redis://host:port/db``: relay rooms through Redis pub/sub so publishers and
+        watchers may be on different replicas; None: rooms are local to the process.
+    ssl_certfile, ssl_keyfile : Path or None
+        Serve HTTPS/WSS (``facetrack serve``); both or neither.
     """
 
     api_keys: frozenset[str] = field(default_factory=frozenset)
@@ -87,6 +102,12 @@ class WebSettings:
     workers: int = 1
     host: str = "127.0.0.1"
     port: int = 8000
+    max_watchers: int = 256
+    max_watcher_queue: int = 50
+    allowed_origins: frozenset[str] = field(default_factory=frozenset)
+    rooms_redis_url: str | None = None
+    ssl_certfile: Path | None = None
+    ssl_keyfile: Path | None = None
 
     def __post_init__(self) -> None:
         for name in (
@@ -98,6 +119,8 @@ class WebSettings:
             "max_upload_bytes",
             "max_upload_frames",
             "workers",
+            "max_watchers",
+            "max_watcher_queue",
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"FACETRACK_{name.upper()} must be at least 1")
@@ -110,6 +133,17 @@ class WebSettings:
             raise ValueError("FACETRACK_COMPUTE must be 'thread' or 'process'")
         if self.max_fps < 0:
             raise ValueError("FACETRACK_MAX_FPS must be 0 (unlimited) or positive")
+        for origin in self.allowed_origins:
+            if origin != "*" and not _ORIGIN.match(origin):
+                raise ValueError(
+                    f"FACETRACK_ALLOWED_ORIGINS: {origin!r} is not an origin "
+                    "(scheme://host[:port], no path)"
+                )
+        if (self.ssl_certfile is None) != (self.ssl_keyfile is None):
+            raise ValueError("FACETRACK_SSL_CERTFILE and FACETRACK_SSL_KEYFILE go together")
+
+
+_ORIGIN = re.compile(r"^[a-z][a-z0-9+.-]*://[^/\s?#]+$")
 
 
 def settings_from_env(environ: Mapping[str, str] | None = None) -> WebSettings:
@@ -135,14 +169,18 @@ def settings_from_env(environ: Mapping[str, str] | None = None) -> WebSettings:
         try:
             if f.name == "api_keys":
                 kwargs[f.name] = frozenset(k.strip() for k in raw.split(",") if k.strip())
-            elif f.name == "model_path":
+            elif f.name == "allowed_origins":
+                kwargs[f.name] = frozenset(
+                    k.strip().rstrip("/").lower() for k in raw.split(",") if k.strip()
+                )
+            elif f.name in ("model_path", "ssl_certfile", "ssl_keyfile"):
                 kwargs[f.name] = Path(raw)
             elif f.name == "ws_deflate":
                 low = raw.strip().lower()
                 if low not in ("1", "true", "yes", "on", "0", "false", "no", "off"):
                     raise ValueError("expected 1/true/yes/on or 0/false/no/off")
                 kwargs[f.name] = low in ("1", "true", "yes", "on")
-            elif f.name in ("host", "compute"):
+            elif f.name in ("host", "compute", "rooms_redis_url"):
                 kwargs[f.name] = raw
             elif f.name.endswith("_s") or f.name == "max_fps":
                 kwargs[f.name] = float(raw)
