@@ -64,6 +64,7 @@ from .protocol import (
     unpack_frame,
 )
 from .settings import WebSettings, compute_processes, settings_from_env
+from .webclient import add_web_client
 
 __all__ = ["create_app", "app_factory", "load_service_model"]
 
@@ -165,7 +166,10 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
         summary="CANDIDE-3 face tracking with MPEG-4 FBA output",
         description="WebSocket protocol: see docs/protocol.md (`/v1/track`).",
         lifespan=lifespan,
+        docs_url=None,  # served by add_web_client with local assets (no CDN)
+        redoc_url=None,
     )
+    add_web_client(app)
     app.state.settings = settings
     app.state.metrics = metrics
     app.state.gate = _Gate(settings.max_sessions)
