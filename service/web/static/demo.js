@@ -1,0 +1,332 @@
+// The demo page at /: the camera, the tracked mesh and parameters live, and the far end (the
+// face animated from the FBA stream alone) side by side. URL parameters: autostart=1,
+// room=NAME (publish), watch=NAME (watch another room), mode=live|lossless, key=API_KEY,
+// texture=0 (shaded far end). State for tests and benchmarks: window.facetrack.
+
+import { FacetrackSession, RoomWatcher, nowMs } from "./facetrack.js";
+import { interpolated } from "./fba.js";
+import { FaceRenderer, FapPlayer } from "./player.js";
+
+const $ = (id) => document.getElementById(id);
+const params = new URLSearchParams(location.search);
+const wsBase = `${location.protocol === "https:" ? "wss:" : "ws:"}//${location.host}`;
+const AU_ORDER = [
+  "upper_lip_raiser", "jaw_drop", "lip_stretcher", "brow_lowerer", "lip_corner_depressor",
+  "outer_brow_raiser", "eyes_closed",
+];
+const MAX_LATENCIES = 5000;
+
+const state = (window.facetrack = {
+  status: null, nReplies: 0, nPointsDrawn: 0, lastPoints: null, errors: [], reconnects: 0,
+  far: { source: null, nDrawn: 0, state: null, textured: false, lastFaps: null },
+  latencies: [], // camera frame -> far-end frame painted, ms
+  ownLatencies: [], // frame sent -> reply, ms
+  session: null, watcher: null, model: null, connected: false, closed: null,
+});
+
+for (const [k, el] of [["room", "room"], ["watch", "watch"], ["mode", "mode"], ["key", "key"]]) {
+  if (params.get(k)) $(el).value = params.get(k);
+}
+if (params.get("texture") === "0") $("texture").checked = false;
+
+function log(msg) {
+  $("log").textContent = msg;
+  state.errors.push(msg);
+}
+
+function setConn(text, cls) {
+  const c = $("conn");
+  c.textContent = text;
+  c.className = `pill ${cls || ""}`;
+}
+
+// ---------------------------------------------------------------- the model and the far end
+
+let player = null;
+let farFace = null;
+let faces = null;
+
+async function loadModel() {
+  const r = await fetch("/v1/model/candide3");
+  if (!r.ok) throw new Error(`GET /v1/model/candide3: ${r.status} ${await r.text()}`);
+  const model = await r.json();
+  state.model = { n_vertices: model.n_vertices, n_faces: model.faces.length };
+  faces = model.faces;
+  player = new FapPlayer(model);
+  farFace = new FaceRenderer($("far"), player);
+  farFace.draw(new Map()); // the neutral face until a stream comes
+}
+
+function drawFar(fbaFrame, timestampMs) {
+  if (!fbaFrame || !farFace) return;
+  const faps = interpolated(fbaFrame);
+  farFace.draw(faps);
+  state.far.nDrawn += 1;
+  state.far.lastFaps = Object.fromEntries(faps);
+  $("farFrames").textContent = String(state.far.nDrawn);
+  if (timestampMs !== undefined && timestampMs !== null) {
+    requestAnimationFrame(() => {
+      const ms = nowMs() - timestampMs; // camera capture -> this frame painted
+      state.latencies.push(ms);
+      if (state.latencies.length > MAX_LATENCIES) state.latencies.shift();
+      $("farLat").textContent = `${ms} ms`;
+    });
+  }
+}
+
+async function textureFrom(source, points) {
+  if (!$("texture").checked || !farFace || !points) return;
+  const bitmap = await createImageBitmap(source);
+  farFace.setTexture(bitmap, points);
+  state.far.textured = true;
+}
+
+// ---------------------------------------------------------------- the camera and the session
+
+const video = $("video");
+const overlay = $("overlay");
+const ring = []; // the last captured frames (canvas per seq) for the snapshot
+let camera = null;
+let session = null;
+let watcher = null;
+let capturing = false;
+let haveSnapshot = false;
+
+function captureCanvas(w, h) {
+  let slot = ring.find((s) => !s.busy && s.canvas.width === w && s.canvas.height === h);
+  if (!slot) {
+    const canvas = document.createElement("canvas");
+    canvas.width = w;
+    canvas.height = h;
+    slot = { canvas, seq: -1, busy: false };
+    ring.push(slot);
+    if (ring.length > 6) ring.shift();
+  }
+  return slot;
+}
+
+async function sendOne(captureMs) {
+  const w = video.videoWidth, h = video.videoHeight;
+  if (!w || !h) return;
+  const slot = captureCanvas(w, h);
+  slot.busy = true;
+  slot.canvas.getContext("2d").drawImage(video, 0, 0, w, h);
+  const blob = await new Promise((r) => slot.canvas.toBlob(r, "image/jpeg", 0.85));
+  const bytes = new Uint8Array(await blob.arrayBuffer());
+  slot.busy = false;
+  if (!session || !session.connected || session.closed) return;
+  slot.seq = session.sendFrame(bytes, { timestampMs: captureMs });
+}
+
+function window_() {
+  return $("mode").value === "lossless" ? 4 : 2;
+}
+
+function onCameraFrame(now, meta) {
+  if (!capturing) return;
+  scheduleFrame();
+  if (!session || !session.connected || session.inFlight >= window_()) return;
+  const t = meta && meta.captureTime ? meta.captureTime : now;
+  sendOne(Math.floor(performance.timeOrigin + t)).catch((e) => log(`capture: ${e}`));
+}
+
+function scheduleFrame() {
+  if ("requestVideoFrameCallback" in video) video.requestVideoFrameCallback(onCameraFrame);
+  else setTimeout(() => onCameraFrame(performance.now(), null), 1000 / 30);
+}
+
+function drawOverlay(points) {
+  const w = video.videoWidth, h = video.videoHeight;
+  if (overlay.width !== w || overlay.height !== h) {
+    overlay.width = w;
+    overlay.height = h;
+  }
+  const ctx = overlay.getContext("2d");
+  ctx.clearRect(0, 0, w, h);
+  if (!points) return;
+  ctx.strokeStyle = "rgba(80, 230, 80, 0.8)";
+  ctx.lineWidth = 1;
+  ctx.beginPath();
+  for (const [a, b, c] of faces || []) {
+    ctx.moveTo(points[a][0], points[a][1]);
+    ctx.lineTo(points[b][0], points[b][1]);
+    ctx.lineTo(points[c][0], points[c][1]);
+    ctx.closePath();
+  }
+  ctx.stroke();
+  ctx.fillStyle = "#ff4";
+  for (const [x, y] of points) ctx.fillRect(x - 1.5, y - 1.5, 3, 3);
+  state.nPointsDrawn = points.length;
+  state.lastPoints = points;
+}
+
+function showParams(reply) {
+  $("status").textContent = reply.status;
+  $("frames").textContent = String(state.nReplies);
+  $("dropped").textContent = String(reply.n_dropped);
+  const p = reply.pose;
+  $("pose").textContent = p
+    ? `pitch ${(p.rx * 57.3).toFixed(1)}°  yaw ${(p.ry * 57.3).toFixed(1)}°  roll ${(p.rz * 57.3).toFixed(1)}°  ` +
+      `x ${p.tx.toFixed(0)}  y ${p.ty.toFixed(0)}  scale ${p.scale.toFixed(1)}`
+    : "–";
+  $("fit").textContent = reply.error !== undefined && reply.error !== null ? reply.error.toPrecision(3) : "–";
+  const aus = reply.action_units || {};
+  const box = $("aus");
+  if (!box.childElementCount) {
+    for (const name of AU_ORDER) {
+      box.insertAdjacentHTML("beforeend",
+        `<span>${name.replaceAll("_", " ")}</span><div class="bar"><span id="au_${name}"></span></div><span id="auv_${name}"></span>`);
+    }
+  }
+  for (const name of AU_ORDER) {
+    const v = aus[name];
+    const bar = $(`au_${name}`);
+    if (v === undefined) {
+      bar.style.width = "0";
+      $(`auv_${name}`).textContent = "";
+      continue;
+    }
+    const x = Math.max(-1, Math.min(1, v));
+    bar.style.left = `${50 + Math.min(0, x) * 50}%`;
+    bar.style.width = `${Math.abs(x) * 50}%`;
+    $(`auv_${name}`).textContent = v.toFixed(2);
+  }
+}
+
+function startSession() {
+  const room = $("room").value.trim();
+  const options = {
+    frame: { encoding: "jpeg" },
+    mode: $("mode").value,
+    fps: 25,
+    outputs: { points: true },
+    maxReconnects: 40,
+  };
+  if (room) options.room = room;
+  if ($("key").value) options.apiKey = $("key").value;
+  session = new FacetrackSession(`${wsBase}/v1/track`, options);
+  state.session = session;
+  session.addEventListener("ready", (e) => {
+    state.connected = true;
+    setConn(`session ${e.detail.session_id.slice(0, 8)}${room ? ` → room ${room}` : ""}`, "ok");
+  });
+  session.addEventListener("reconnecting", (e) => {
+    state.connected = false;
+    setConn(`reconnecting (${e.detail.attempt})…`, "bad");
+  });
+  session.addEventListener("reconnected", () => {
+    state.connected = true;
+    state.reconnects += 1;
+    setConn(`resumed (${state.reconnects})${room ? ` → room ${room}` : ""}`, "ok");
+  });
+  session.addEventListener("close", (e) => {
+    state.connected = false;
+    state.closed = e.detail;
+    setConn(`closed ${e.detail.code ?? ""}`, "bad");
+    if (e.detail.code !== 1000) log(`session closed: ${e.detail.code} ${e.detail.reason}`);
+  });
+  session.addEventListener("error", (e) => log(`${e.detail.code}: ${e.detail.message}`));
+  session.addEventListener("frame", (e) => {
+    const { reply, fbaFrame, sentAt } = e.detail;
+    state.nReplies += 1;
+    state.status = reply.status;
+    if (sentAt) {
+      state.ownLatencies.push(nowMs() - sentAt);
+      if (state.ownLatencies.length > MAX_LATENCIES) state.ownLatencies.shift();
+      $("lat").textContent = `${nowMs() - sentAt} ms`;
+    }
+    showParams(reply);
+    drawOverlay(reply.status === "detecting" || reply.status === "lost" ? null : reply.points);
+    $("fbaBytes").textContent = `${session._decoder.bytes.length} B`;
+    if (!watcher) {
+      drawFar(fbaFrame, reply.timestamp_ms);
+      if (!haveSnapshot && reply.status === "tracking" && reply.points) {
+        const slot = ring.find((s) => s.seq === reply.seq && !s.busy);
+        if (slot) {
+          haveSnapshot = true;
+          textureFrom(slot.canvas, reply.points).catch((err) => log(`texture: ${err}`));
+        }
+      }
+    }
+  });
+  return session.connect();
+}
+
+function startWatcher(room) {
+  $("farTitle").textContent = `room ${room}`;
+  state.far.source = `room:${room}`;
+  watcher = new RoomWatcher(`${wsBase}/v1/rooms/${encodeURIComponent(room)}`, {
+    apiKey: $("key").value || null,
+  });
+  state.watcher = watcher;
+  const show = (s) => {
+    state.far.state = s;
+    $("farState").textContent = s;
+  };
+  watcher.addEventListener("room", (e) => show(`room ${e.detail.room}: ${e.detail.state}`));
+  watcher.addEventListener("publisher", (e) => {
+    farFace.reset();
+    farFace.setTexture(null);
+    state.far.textured = false;
+    show(`live: session ${e.detail.session_id.slice(0, 8)} at ${e.detail.fps} fps`);
+  });
+  watcher.addEventListener("snapshot", async (e) => {
+    const s = e.detail;
+    const bytes = Uint8Array.from(atob(s.jpeg_base64), (c) => c.charCodeAt(0));
+    await textureFrom(new Blob([bytes], { type: "image/jpeg" }), s.points).catch((err) => log(`snapshot: ${err}`));
+  });
+  watcher.addEventListener("frame", (e) => drawFar(e.detail.fbaFrame, e.detail.msg.timestamp_ms));
+  watcher.addEventListener("end", () => show("the publisher left"));
+  watcher.addEventListener("reconnecting", (e) => show(`reconnecting (${e.detail.attempt})…`));
+  watcher.addEventListener("error", (e) => log(`room: ${e.detail.message}`));
+  watcher.addEventListener("close", (e) => show(`closed ${e.detail.code ?? ""} ${e.detail.reason || ""}`));
+  return watcher.connect();
+}
+
+async function start() {
+  $("start").disabled = true;
+  try {
+    if (!player) await loadModel();
+    const watch = $("watch").value.trim();
+    state.far.source = watch ? `room:${watch}` : "own";
+    if (watch && !watcher) await startWatcher(watch);
+    camera = await navigator.mediaDevices.getUserMedia({ video: { width: 640, height: 480 }, audio: false });
+    video.srcObject = camera;
+    await video.play();
+    $("youInfo").textContent = `${video.videoWidth}x${video.videoHeight}`;
+    await startSession();
+    capturing = true;
+    scheduleFrame();
+    $("stop").disabled = false;
+  } catch (exc) {
+    log(`could not start: ${exc && exc.reason ? `${exc.code} ${exc.reason}` : exc}`);
+    $("start").disabled = false;
+  }
+}
+
+async function stop() {
+  capturing = false;
+  $("stop").disabled = true;
+  if (session && !session.closed) {
+    try {
+      await session.end();
+    } catch (exc) {
+      log(`end: ${exc.reason || exc}`);
+    }
+  }
+  if (camera) for (const t of camera.getTracks()) t.stop();
+  $("start").disabled = false;
+  setConn("ended");
+}
+
+$("start").addEventListener("click", start);
+$("stop").addEventListener("click", stop);
+window.facetrackStop = stop;
+loadModel()
+  .then(() => {
+    const watch = params.get("watch");
+    if (params.get("autostart") === "1") return start();
+    if (watch) return startWatcher(watch);
+    return null;
+  })
+  .catch((exc) => log(String(exc)));
