@@ -38,7 +38,7 @@ def _docs_assets() -> Path:
 @lru_cache(maxsize=4)
 def _candide3_cached(wfm_path: str, fdp_path: str, mtime: float) -> dict[str, Any]:
     from service.core.candide import load_wfm
-    from service.fap.faps import FAP_INFO, Fap
+    from service.fap.faps import FAP_INFO
     from service.fap.fapu import load_feature_map
 
     wfm = load_wfm(wfm_path)
