@@ -432,9 +432,9 @@ class RoomHub:
 
     def remote_frame(self, name: str, session_id: str, meta: dict[str, Any], chunk: bytes,
                      intra: bool, tail: bytes) -> None:  # fmt: skip
+        """A remote publisher's frame (relay)."""
         room = self.rooms.get(name)
         if room is None or room.local or room.publisher is None:
-        """A remote publisher's frame (relay)."""
             return
         if room.publisher.session_id != session_id:
             return
