@@ -83,6 +83,7 @@ class Frame:
     payload: bytes
     t_recv: float
     n_pixels: int = 0  # width x height from the image header (0: not known)
+    snapshot: bool = False  # return the projected mesh points too (a room's snapshot)
 
 
 @dataclass(frozen=True)
@@ -145,7 +146,9 @@ class Served(NamedTuple):
     loop appends them (:meth:`service.web.app._Connection` does). ``calibration`` is the
     person calibration when it changed with this frame, else None. ``wants_detection``: the
     tracker may run its face detector on the next frame (it has no face, or is about to
-    re-detect).
+    re-detect). ``clock`` is the FBA stream clock after the chunk (``SessionFrame.clock``);
+    ``points`` the projected mesh (pixels, 2 decimals) when the frame asked for a snapshot and
+    has a face.
     """
 
     status: str
@@ -157,6 +160,8 @@ class Served(NamedTuple):
     calibration: dict[str, Any] | None
     reply_json: str
     wants_detection: bool
+    clock: tuple[int, float] = (0, 0.0)
+    points: list[list[float]] | None = None
 
 
 class HostedSession:
@@ -226,9 +231,12 @@ def serve_frame(h: HostedSession, frame: Frame) -> Served:
     changed = None
     if t.calibration is not None and t.calibration != h.calibration:
         h.calibration = changed = t.calibration
+    r = sf.result
+    points = np.round(r.points, 2).tolist() if frame.snapshot and r.points.shape[0] else None
     return Served(
-        str(sf.result.status), bool(sf.intra), sf.chunk, sf.tail, t.track_ms, t.reinit,
-        changed, frame_reply_json(frame, sf, t.track_ms, h.reply), h.session.wants_colour,
+        str(r.status), bool(sf.intra), sf.chunk, sf.tail, t.track_ms, t.reinit, changed,
+        frame_reply_json(frame, sf, t.track_ms, h.reply), h.session.wants_colour, sf.clock,
+        points,
     )  # fmt: skip
 
 
@@ -413,9 +421,13 @@ class SessionHandle:
         """Start the FBA stream; returns the header chunk."""
         return await self._call("header")
 
-    async def resume(self) -> None:
+    async def resume(self, t0_ms: int | None = None, next_pts_ms: float | None = None) -> None:
         """Continue a stream the client already holds (see ``TrackingSession.resume``)."""
-        await self._call("resume")
+        await self._call("resume", t0_ms, next_pts_ms)
+
+    async def fapu(self) -> dict[str, float]:
+        """FAPU of the session's neutral face now (see ``TrackingSession.fapu``)."""
+        return await self._call("fapu")
 
     async def force_intra(self) -> None:
         """Code the next frame's FBA chunk as an intra frame (a new listener, a seek)."""

@@ -14,7 +14,15 @@ from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
 from service.session import SessionOptions, TrackingSession
-from service.web.compute import Frame, HostedSession, ReplyOptions, serve_frame, track_frame
+from service.web.compute import (
+    Frame,
+    HostedSession,
+    ReplyOptions,
+    Served,
+    frame_reply_json,
+    serve_frame,
+    track_frame,
+)
 from service.web.frames import FrameSpec
 from service.web.protocol import CloseCode, FrameEncoding, FrameReply, ResumeState
 
@@ -67,8 +75,9 @@ def _pydantic_reply(fr: Frame, sf, track_ms: float, o: ReplyOptions) -> dict:
         fba_bytes=len(sf.chunk) if o.fba else 0,
         fba_tail=sf.tail.hex() if o.fba else "",
         intra=sf.intra,
-        resume=ResumeState(session_id="s", n_frames=1, n_dropped=3, last_seq=fr.seq,
-                           last_timestamp_ms=fr.timestamp_ms),
+        resume=ResumeState(session_id='s"1', n_frames=7, n_dropped=3, last_seq=fr.seq,
+                           last_timestamp_ms=fr.timestamp_ms, fba_t0_ms=sf.clock[0],
+                           fba_next_pts_ms=sf.clock[1]),
     )
     return json.loads(reply.model_dump_json(exclude_none=True))
 
@@ -79,28 +88,26 @@ def _pydantic_reply(fr: Frame, sf, track_ms: float, o: ReplyOptions) -> dict:
      ReplyOptions(json_params=False, fba=False)],
 )
 def test_rendered_reply_equals_the_protocol_model(model, jpegs, outputs):
-    """The compute side's JSON (plus the event loop's fields) equals FrameReply's, for a
-    frame without a face (NaN error) and tracked frames."""
+    """The compute side's JSON plus the event loop's fields (``_Connection._reply``) equals
+    FrameReply's, for a frame without a face (NaN error) and tracked frames."""
     import cv2
 
-    black = cv2.imencode(".jpg", np.zeros((480, 640, 3), np.uint8))[1].tobytes()
+    from service.web.app import _Connection
+
+    black = cv2.imencode(".jpg", np.zeros((300, 400, 3), np.uint8))[1].tobytes()
     h = HostedSession(TrackingSession(model, SessionOptions(fps=25)), SPEC, outputs, None)
     h.session.header()
+    conn = _Connection.__new__(_Connection)  # only the reply's fields
+    conn.session_id, conn.n_frames, conn.n_dropped = 's"1', 7, 3
     for i, payload in enumerate([black, *jpegs[:4]]):
         fr = Frame(i, 0, i * 40, payload, 0.0)
         t = track_frame(h.session, SPEC, fr)
-        mine = json.loads(
-            serve_frame_reply_with(h, fr, t) + ',"latency_ms":1.25,"n_dropped":3,"resume":'
-            f'{{"session_id":"s","n_frames":1,"n_dropped":3,"last_seq":{i},'
-            f'"last_timestamp_ms":{i * 40}}}}}'
-        )
-        assert mine == _pydantic_reply(fr, t.frame, t.track_ms, outputs)
-
-
-def serve_frame_reply_with(h: HostedSession, fr: Frame, t) -> str:
-    from service.web.compute import frame_reply_json
-
-    return frame_reply_json(fr, t.frame, t.track_ms, h.reply)
+        conn.last_seq, conn.last_ts_done = i, i * 40
+        served = Served(str(t.frame.result.status), t.frame.intra, t.frame.chunk, t.frame.tail,
+                        t.track_ms, t.reinit, None,
+                        frame_reply_json(fr, t.frame, t.track_ms, outputs), False, t.frame.clock)
+        assert json.loads(conn._reply(served, 1.25)) == _pydantic_reply(
+            fr, t.frame, t.track_ms, outputs)
 
 
 def test_serve_frame_reports_a_calibration_once(model, jpegs):
