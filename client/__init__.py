@@ -1,5 +1,5 @@
 """Sample client of the facetrack service: ``TrackClient`` and the ``facetrack-client`` CLI."""
 
-from .api import ClientStats, FrameEvent, SessionClosed, TrackClient
+from .api import ClientStats, FrameEvent, RoomSummary, SessionClosed, TrackClient, watch_room
 
-__all__ = ["TrackClient", "FrameEvent", "SessionClosed", "ClientStats"]
+__all__ = ["TrackClient", "FrameEvent", "SessionClosed", "ClientStats", "RoomSummary", "watch_room"]

@@ -10,6 +10,11 @@ Every frame, in order, as fast as the server allows::
 
     python -m client stream clip.mp4 --mode lossless --fast --fba out.fba --fap out.fap
 
+Publish to a room, and watch it from elsewhere (the concatenated binary is one .fba)::
+
+    python -m client stream clip.mp4 --room call-1 --url ws://127.0.0.1:8000/v1/track
+    python -m client watch call-1 --url ws://127.0.0.1:8000 --fba far.fba
+
 Upload a file over HTTP and get the whole track back::
 
     python -m client upload clip.mp4 --url http://127.0.0.1:8000 --fba out.fba --jsonl t.jsonl
@@ -21,6 +26,7 @@ import argparse
 import asyncio
 import base64
 import json
+import ssl
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -56,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--calibration", type=Path, help="start from a saved calibration (JSON)")
     s.add_argument("--save-calibration", type=Path, help="save the calibration (JSON)")
     s.add_argument("--reconnects", type=int, default=5, help="reconnection tries per drop")
+    s.add_argument("--room", help="publish the FBA stream to this room (see `watch`)")
+    s.add_argument("--cafile", type=Path,
+                   help="trust this CA / self-signed certificate for wss:// URLs")
     s.add_argument("--compress", action="store_true",
                    help="offer permessage-deflate (raw frames over a slow link; costs CPU)")
     s.add_argument("--quiet", action="store_true", help="no live progress line")
@@ -71,6 +80,16 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--api-key")
     u.add_argument("--quiet", action="store_true")
     u.set_defaults(func=_cmd_upload)
+
+    w = sub.add_parser("watch", help="watch a room: the FBA stream its publisher sends")
+    w.add_argument("room")
+    w.add_argument("--url", default="ws://127.0.0.1:8000",
+                   help="the service (ws://host:port) or the full /v1/rooms/ROOM URL")
+    w.add_argument("--fba", type=Path, help="write the FBA stream here")
+    w.add_argument("--jsonl", type=Path, help="write every text message here")
+    w.add_argument("--api-key")
+    w.add_argument("--cafile", type=Path, help="trust this CA for wss:// URLs")
+    w.set_defaults(func=_cmd_watch)
     return p
 
 
@@ -99,6 +118,8 @@ def _cmd_stream(args: argparse.Namespace) -> int:
             calibration=calibration,
             max_reconnects=args.reconnects,
             compress=args.compress,
+            room=args.room,
+            ssl=_ssl_context(args.cafile),
             progress=None if args.quiet else _stderr,
             keep_replies=False,
         )
@@ -120,6 +141,33 @@ def _cmd_stream(args: argparse.Namespace) -> int:
         )
     )
     return 0
+
+
+def _ssl_context(cafile: Path | None) -> ssl.SSLContext | None:
+    return ssl.create_default_context(cafile=str(cafile)) if cafile is not None else None
+
+
+def _cmd_watch(args: argparse.Namespace) -> int:
+    from .api import watch_room
+
+    base = args.url.rstrip("/")
+    url = base if "/v1/rooms/" in base else f"{base}/v1/rooms/{args.room}"
+    fh = args.fba.open("wb") if args.fba else None
+    try:
+        summary = asyncio.run(
+            watch_room(url, api_key=args.api_key, fba_file=fh, ssl=_ssl_context(args.cafile))
+        )
+    finally:
+        if fh is not None:
+            fh.close()
+    if args.jsonl:
+        with args.jsonl.open("w") as out:
+            for m in summary.messages:
+                out.write(json.dumps(m) + "\n")
+    end = next((m for m in summary.messages if m.get("type") == "end"), None)
+    print(json.dumps({"frames": len(summary.frames), "fba_bytes": summary.n_bytes,
+                      "ended": end is not None, "close_code": summary.close_code}))  # fmt: skip
+    return 0 if end is not None else 1
 
 
 def _cmd_upload(args: argparse.Namespace) -> int:

@@ -23,6 +23,7 @@ import time
 from collections import OrderedDict
 from collections.abc import AsyncIterator, Mapping
 from dataclasses import dataclass, field
+from ssl import SSLContext
 from typing import Any, BinaryIO
 
 from websockets.asyncio.client import ClientConnection, connect
@@ -44,7 +45,9 @@ from service.web.protocol import (
     pack_frame,
 )
 
-__all__ = ["TrackClient", "FrameEvent", "SessionClosed", "ClientStats"]
+__all__ = [
+    "RoomSummary",
+    "watch_room","TrackClient", "FrameEvent", "SessionClosed", "ClientStats"]
 
 #: Close codes after which the client reconnects and resumes (``None``: no close frame, the
 #: connection was lost). Every other code ends the session for good.
@@ -127,6 +130,11 @@ class TrackClient:
         Offer permessage-deflate. Off by default: JPEG/PNG frames do not compress, and
         deflating every frame costs more CPU (about 1.6 ms per 640x480 JPEG) than the service
         spends tracking it. Worth it only for raw frames over a slow link.
+    room : str, optional
+        Publish the session's FBA stream to this room (watchers: :func:`watch_room`).
+    ssl : ssl.SSLContext, optional
+        For ``wss://`` URLs with a private CA or self-signed certificate (default: the
+        system's CAs).
     """
 
     def __init__(
@@ -146,8 +154,11 @@ class TrackClient:
         reconnect_delay_s: float = 0.2,
         open_timeout_s: float = 10.0,
         compress: bool = False,
+        room: str | None = None,
+        ssl: SSLContext | None = None,
     ) -> None:
         self.url = url
+        self.ssl = ssl
         self.hello = Hello(
             frame=frame if isinstance(frame, FrameFormat) else FrameFormat(**frame),
             fps=fps,
@@ -156,6 +167,7 @@ class TrackClient:
             fba=FbaOptions(**(fba or {})),
             api_key=api_key,
             calibration=dict(calibration) if calibration else None,
+            room=room,
         )
         self.fba_file = fba_file
         self.window = max(1, window)
@@ -315,6 +327,7 @@ class TrackClient:
             max_queue=64,
             ping_interval=None,
             compression="deflate" if self.compress else None,
+            **({"ssl": self.ssl} if self.ssl is not None else {}),
         )
         try:
             await ws.send(hello.model_dump_json(by_alias=True, exclude_none=True))
@@ -473,3 +486,99 @@ class TrackClient:
             self._unacked.pop(seq, None)
         async with self._space:
             self._space.notify_all()
+
+
+@dataclass
+class RoomSummary:
+    """What :func:`watch_room` saw.
+
+    Attributes
+    ----------
+    messages : list of dict
+        Every text message, in order (``room``, ``publisher``, ``snapshot``, ``frame``, ...).
+    n_bytes : int
+        FBA bytes received (header, chunks, end chunk).
+    close_code : int or None
+        The server's close code (1000 after the publisher's end).
+    arrivals : list of float
+        ``time.perf_counter()`` when each ``frame`` message arrived (for latency checks).
+    """
+
+    messages: list[dict[str, Any]] = field(default_factory=list)
+    n_bytes: int = 0
+    close_code: int | None = None
+    arrivals: list[float] = field(default_factory=list)
+
+    @property
+    def frames(self) -> list[dict[str, Any]]:
+        """The ``frame`` messages."""
+        return [m for m in self.messages if m.get("type") == "frame"]
+
+
+async def watch_room(
+    url: str,
+    *,
+    api_key: str | None = None,
+    fba_file: BinaryIO | None = None,
+    ssl: SSLContext | None = None,
+    open_timeout_s: float = 10.0,
+) -> RoomSummary:
+    """Watch a room until its publisher ends (or the server closes the socket).
+
+    Parameters
+    ----------
+    url : str
+        ``ws://host:port/v1/rooms/ROOM``.
+    api_key : str, optional
+    fba_file : binary file, optional
+        Receives every binary message: together they are one valid FBA stream.
+    ssl : ssl.SSLContext, optional
+    open_timeout_s : float
+
+    Returns
+    -------
+    RoomSummary
+
+    Notes
+    -----
+    When the socket closes without the room's ``end`` (the server shut down: 1012), the
+    stream written to ``fba_file`` is closed at its last complete chunk (its ``fba_tail`` and
+    the end code), so the file stays valid.
+    """
+    out = RoomSummary()
+    tail = b""  # closes the stream after the last binary message received
+    next_tail = b""
+    ended = False
+    async with connect(
+        url,
+        open_timeout=open_timeout_s,
+        max_size=64 * 1024 * 1024,
+        ping_interval=None,
+        compression=None,
+        **({"ssl": ssl} if ssl is not None else {}),
+    ) as ws:
+        await ws.send(json.dumps({"type": "watch", "protocol": 1, "api_key": api_key}))
+        try:
+            async for msg in ws:
+                if isinstance(msg, bytes):
+                    out.n_bytes += len(msg)
+                    tail = next_tail
+                    if fba_file is not None:
+                        fba_file.write(msg)
+                    continue
+                obj = json.loads(msg)
+                out.messages.append(obj)
+                kind = obj.get("type")
+                if kind == "frame":
+                    out.arrivals.append(time.perf_counter())
+                    next_tail = bytes.fromhex(obj.get("fba_tail", ""))
+                elif kind == "publisher":
+                    next_tail = b"\x7f"  # after the (aligned) header
+                elif kind == "end":
+                    ended = True
+        except ConnectionClosed:
+            pass
+        out.close_code = ws.close_code
+    if not ended and tail and fba_file is not None:
+        fba_file.write(tail + b"\x00\x00\x01\xb1")
+    return out

@@ -9,6 +9,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from ssl import SSLContext
 from typing import Any, TextIO
 
 import numpy as np
@@ -78,6 +79,8 @@ async def stream_source(
     compress: bool = False,
     progress: Callable[[str], None] | None = None,
     keep_replies: bool = True,
+    room: str | None = None,
+    ssl: SSLContext | None = None,
 ) -> StreamSummary:
     """Send every frame of ``source`` and collect the replies.
 
@@ -93,7 +96,7 @@ async def stream_source(
         How frames travel (``jpeg``, ``png``, ``grey``, ``bgr``).
     fba_path, fap_path, jsonl_path : Path, optional
         Files to write: the FBA stream, the ASCII ``.fap`` and one JSON line per reply.
-    outputs, fba, api_key, calibration, max_reconnects, window, compress
+    outputs, fba, api_key, calibration, max_reconnects, window, compress, room, ssl
         As for :class:`~client.api.TrackClient`.
     progress : callable, optional
         Called with a status line about twice a second.
@@ -126,6 +129,8 @@ async def stream_source(
             max_reconnects=max_reconnects,
             window=window,
             compress=compress,
+            room=room,
+            ssl=ssl,
         ) as client:
             summary.stats = client.stats
 

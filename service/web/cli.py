@@ -30,6 +30,9 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
                    help="compute processes per worker (FACETRACK_COMPUTE_PROCESSES, "
                    "default 0 = one per CPU)")
     p.add_argument("--model", help="trained model to serve (FACETRACK_MODEL_PATH)")
+    p.add_argument("--ssl-certfile",
+                   help="serve HTTPS/WSS with this PEM certificate (FACETRACK_SSL_CERTFILE)")
+    p.add_argument("--ssl-keyfile", help="its private key (FACETRACK_SSL_KEYFILE)")
     p.add_argument("--log-level", default="info", help="uvicorn log level (default info)")
     p.set_defaults(func=_serve)
 
@@ -46,6 +49,8 @@ def _serve(args: argparse.Namespace) -> int:
         "compute": args.compute,
         "compute_processes": args.compute_processes,
         "model_path": args.model,
+        "ssl_certfile": args.ssl_certfile,
+        "ssl_keyfile": args.ssl_keyfile,
     }
     for name, value in overrides.items():
         if value is not None:
@@ -73,5 +78,7 @@ def _serve(args: argparse.Namespace) -> int:
         ws_per_message_deflate=settings.ws_deflate,
         log_level=args.log_level,
         timeout_graceful_shutdown=5,
+        ssl_certfile=str(settings.ssl_certfile) if settings.ssl_certfile else None,
+        ssl_keyfile=str(settings.ssl_keyfile) if settings.ssl_keyfile else None,
     )
     return 0
