@@ -23,6 +23,10 @@ from service.fap.fba import decode
 from .conftest import REPO, clip_path, free_port, start_server, stop_server
 
 
+def _ctx(certfile):
+    return ssl.create_default_context(cafile=str(certfile))
+
+
 def _room_url(server, room):
     return f"ws://127.0.0.1:{server.port}/v1/rooms/{room}"
 
@@ -111,7 +115,7 @@ def tls_server(tmp_path_factory, cert):
     while time.monotonic() < deadline:
         assert proc.poll() is None, "server exited"
         try:
-            if httpx.get(f"https://127.0.0.1:{port}/readyz", verify=ssl.create_default_context(cafile=str(certfile)),
+            if httpx.get(f"https://127.0.0.1:{port}/readyz", verify=_ctx(certfile),
                          timeout=1).status_code == 200:  # fmt: skip
                 break
         except httpx.HTTPError:
@@ -163,12 +167,12 @@ def test_origins_on_a_real_socket(tls_server):
     assert '"ready"' in asyncio.run(handshake(None))  # the Python client sends no Origin
     assert '"ready"' in asyncio.run(handshake(f"https://127.0.0.1:{port}"))  # its own page
     base = f"https://127.0.0.1:{port}"
-    pre = httpx.options(base + "/v1/track/file", verify=ssl.create_default_context(cafile=str(certfile)), headers={
+    pre = httpx.options(base + "/v1/track/file", verify=_ctx(certfile), headers={
         "Origin": "https://app.example.com", "Access-Control-Request-Method": "POST",
         "Access-Control-Request-Headers": "X-API-Key"})  # fmt: skip
     assert pre.status_code == 204
     assert "x-api-key" in pre.headers["access-control-allow-headers"].lower()
-    bad = httpx.get(base + "/healthz", verify=ssl.create_default_context(cafile=str(certfile)),
+    bad = httpx.get(base + "/healthz", verify=_ctx(certfile),
                     headers={"Origin": "https://evil.example.net"})  # fmt: skip
     assert bad.status_code == 403
 
