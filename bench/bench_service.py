@@ -11,6 +11,14 @@ the service's own per-frame function (``track_frame``: decode + track + FAPs + F
 process on the same JPEGs, so the service's throughput is given as a ratio.
 
     .venv/bin/python bench/bench_service.py --sessions 1 4 8 16 --seconds 8
+
+Fair compute (issue 12): ``--join-every 0.5`` adds a new session every 0.5 s to each loaded
+run (each joiner streams to the end; its first frames run the face detector) and reports the
+round-trip percentiles of every session's frames after its first second; ``--burst 30``
+instead starts 30 sessions at once, 2 s into the run, and reports the largest gap between
+replies of the sessions that were already streaming. ``--detect-processes 0`` serves without
+the detection process, for comparison. The bare rate is also measured on all cores (one
+bare process per CPU at once), the reference of the capacity target.
 """
 
 from __future__ import annotations
@@ -74,6 +82,25 @@ def bare_fps(jpegs: list[bytes]) -> float:
             one(n + 10, j)
             n += 1
     return n / (time.perf_counter() - t0)
+
+
+def _bare_worker(jpegs: list[bytes], q: object) -> None:
+    q.put(bare_fps(jpegs))  # type: ignore[attr-defined]
+
+
+def bare_fps_all_cores(jpegs: list[bytes], n: int) -> float:
+    """Frames per second of ``n`` bare processes running at once (one per CPU), summed."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    q = ctx.Queue()
+    procs = [ctx.Process(target=_bare_worker, args=(jpegs, q)) for _ in range(n)]
+    for p in procs:
+        p.start()
+    total = sum(q.get(timeout=300) for _ in procs)
+    for p in procs:
+        p.join(30)
+    return total
 
 
 def loop_lateness(jpegs: list[bytes]) -> np.ndarray:
@@ -160,11 +187,15 @@ def proc_cpu_seconds(pid: int) -> float:
     return _ppid_and_cpu(pid)[1]
 
 
-def start_server(workers: int, compute: str) -> tuple[subprocess.Popen, int]:
+def start_server(
+    workers: int, compute: str, detect_processes: int | None = None
+) -> tuple[subprocess.Popen, int]:
     with socket.socket() as sk:
         sk.bind(("127.0.0.1", 0))
         port = sk.getsockname()[1]
     env = dict(os.environ, PYTHONPATH=str(REPO), FACETRACK_MAX_FPS="0", FACETRACK_COMPUTE=compute)
+    if detect_processes is not None:
+        env["FACETRACK_DETECT_PROCESSES"] = str(detect_processes)
     mod = ["-m", "service.cli", "serve"]
     cmd = [sys.executable, *mod, "--port", str(port), "--workers", str(workers),
            "--log-level", "warning"]  # fmt: skip
@@ -186,8 +217,12 @@ STEADY_AFTER = 25
 
 
 async def one_session(
-    url: str, jpegs: list[bytes], seconds: float, out: dict, phase: float = 0.0
+    url: str, jpegs: list[bytes], seconds: float, out: dict, phase: float = 0.0,
+    delay: float = 0.0, role: str = "",
 ) -> None:
+    """One live session; ``delay``: join that late (and stream ``seconds`` after it)."""
+    if delay:
+        await asyncio.sleep(delay)
     async with TrackClient(url, frame={"encoding": "jpeg"}, mode="live", fps=25,
                            outputs={"json": True, "fba": True}, max_reconnects=0) as c:  # fmt: skip
         server_lat: list[float] = []
@@ -195,10 +230,12 @@ async def one_session(
         sent_at: dict[int, float] = {}
         steady_rtt: list[float] = []
         replied: set[int] = set()
+        reply_times: list[float] = []
 
         async def recv() -> None:
             async for ev in c.events():
                 if isinstance(ev, FrameEvent):
+                    reply_times.append(time.perf_counter())
                     server_lat.append(ev.reply.latency_ms)
                     track_ms.append(ev.reply.track_ms)
                     seq = ev.reply.seq
@@ -228,6 +265,7 @@ async def one_session(
         out["sent"] = out.get("sent", 0) + i
         out["done"] = out.get("done", 0) + end.n_frames
         out["dropped"] = out.get("dropped", 0) + end.n_dropped
+        out.setdefault("reply_times", {}).setdefault(role, []).append(reply_times)
 
 
 async def load(
@@ -241,6 +279,72 @@ async def load(
     await asyncio.gather(*(one_session(url, jpegs, seconds, out, ph) for ph in phases))
     out["wall"] = time.perf_counter() - t0
     return out
+
+
+async def load_with_joins(
+    url: str, jpegs: list[bytes], n: int, seconds: float, join_every: float = 0.0,
+    burst: int = 0, burst_at: float = 2.0,
+) -> dict:
+    """N sessions streaming for ``seconds`` (spread clocks) while others join: one every
+    ``join_every`` s (streaming to the end), or ``burst`` at once at ``burst_at`` s (for
+    3 s). The joiners' results go in ``out["joiners"]``, the N sessions' in ``out``."""
+    out: dict = {}
+    joiners: dict = {}
+    t0 = time.perf_counter()
+    tasks = [one_session(url, jpegs, seconds, out, k / (25.0 * n), role="base")
+             for k in range(n)]  # fmt: skip
+    if join_every:
+        k = 1
+        while k * join_every < seconds - 1.0:
+            tasks.append(one_session(url, jpegs, seconds - k * join_every, joiners, 0.0,
+                                     delay=k * join_every, role="joiner"))  # fmt: skip
+            k += 1
+    for _ in range(burst):
+        tasks.append(one_session(url, jpegs, 3.0, joiners, 0.0, delay=burst_at, role="joiner"))
+    await asyncio.gather(*tasks)
+    out["wall"] = time.perf_counter() - t0
+    out["joiners"] = joiners
+    out["t0"] = t0
+    return out
+
+
+def largest_gaps(times: list[list[float]], t_from: float, t_to: float) -> list[float]:
+    """Per session: the largest time (s) between replies received within [t_from, t_to]."""
+    gaps = []
+    for ts in times:
+        sel = [t for t in ts if t_from <= t <= t_to]
+        gaps.append(max(np.diff(sel)) if len(sel) > 1 else float("inf"))
+    return gaps
+
+
+def fairness(args: argparse.Namespace, jpegs: list[bytes]) -> None:
+    """The ``--join-every`` / ``--burst`` runs (see the module docstring)."""
+    proc, port = start_server(1, "process", args.detect_processes)
+    url = f"ws://127.0.0.1:{port}/v1/track"
+    try:
+        for n in args.sessions:
+            st0, _ = steal_fraction_since(None)
+            load0 = os.getloadavg()[0]
+            r = asyncio.run(load_with_joins(url, jpegs, n, args.seconds, args.join_every,
+                                            args.burst))  # fmt: skip
+            _, steal = steal_fraction_since(st0)
+            j = r["joiners"]
+            base = np.array(r["steady_rtt"] or [0.0])
+            every = np.concatenate([base, np.array(j.get("steady_rtt") or [0.0])])
+            gaps = largest_gaps(r["reply_times"]["base"], r["t0"] + 1.5, r["t0"] + 6.0)
+            n_j = len(j.get("reply_times", {}).get("joiner", []))
+            how = "at once, 2 s in" if args.burst else f"every {args.join_every:g} s"
+            print(
+                f"| {n} | {n_j} | {how} | {np.percentile(base, 50):.1f} "
+                f"| {np.percentile(base, 95):.1f} | {np.percentile(base, 99):.1f} "
+                f"| {np.percentile(every, 99):.1f} "
+                f"| {max(gaps) * 1000:.0f} | {r['steady_dropped']} / {r['steady_sent']} "
+                f"| {j.get('done', 0)} / {j.get('sent', 0)} | {load0:.1f} | {steal:.0%} |",
+                flush=True,
+            )
+    finally:
+        proc.terminate()
+        proc.wait(20)
 
 
 def main() -> int:
@@ -260,21 +364,44 @@ def main() -> int:
         choices=["process", "thread"],
         help="session hosts to compare (FACETRACK_COMPUTE), one server each",
     )
+    ap.add_argument("--join-every", type=float, default=0.0, metavar="S",
+                    help="fairness run: a new session joins every S seconds")
+    ap.add_argument("--burst", type=int, default=0, metavar="K",
+                    help="fairness run: K sessions join at once, 2 s into the run")
+    ap.add_argument("--detect-processes", type=int, choices=[0, 1], default=None,
+                    help="FACETRACK_DETECT_PROCESSES of the server (default: its default, 1)")
+    ap.add_argument("--no-bare", action="store_true", help="skip the bare measurements")
     args = ap.parse_args()
     jpegs = load_jpegs(100)
-    bare = bare_fps(jpegs)
+    if args.join_every or args.burst:
+        print(f"detect_processes={args.detect_processes}  seconds={args.seconds:g}  "
+              f"load average {os.getloadavg()[0]:.2f}")
+        print("| N streaming | joiners | joining | steady RTT p50 ms | p95 | p99 "
+              "| p99 incl. joiners' steady frames | largest reply gap ms (1.5-6 s) "
+              "| steady dropped / sent | joiners served / sent | load | steal |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+        fairness(args, jpegs)
+        return 0
+    from service.web.settings import available_cpus
+
+    n_cpu = available_cpus()
+    bare = 0.0 if args.no_bare else bare_fps(jpegs)
+    bare_all = 0.0 if args.no_bare else bare_fps_all_cores(jpegs, n_cpu)
     print(
-        f"bare per-frame function (track_frame) on 640x480 JPEG, one process: {bare:.1f} fps "
+        f"bare per-frame function (track_frame) on 640x480 JPEG, one process: {bare:.1f} fps; "
+        f"{n_cpu} processes at once (all cores): {bare_all:.1f} fps "
         f"(load average {os.getloadavg()[0]:.2f})"
     )
-    late = loop_lateness(jpegs)
-    print(
-        f"event-loop wake-up lateness beside a tracking thread: p50/p95/p99 "
-        f"{late[0]:.2f} / {late[1]:.2f} / {late[2]:.2f} ms"
-    )
+    bare = bare_all or 1.0
+    if not args.no_bare and "thread" in args.compute:
+        late = loop_lateness(jpegs)
+        print(
+            f"event-loop wake-up lateness beside a tracking thread: p50/p95/p99 "
+            f"{late[0]:.2f} / {late[1]:.2f} / {late[2]:.2f} ms"
+        )
     for compute in args.compute:
         workers = args.workers or (1 if compute == "process" else 2)
-        proc, port = start_server(workers, compute)
+        proc, port = start_server(workers, compute, args.detect_processes)
         url = f"ws://127.0.0.1:{port}/v1/track"
         rows = []
         try:
@@ -306,10 +433,10 @@ def main() -> int:
         print(
             f"compute={compute}  workers={workers}  seconds={args.seconds:g}  "
             f"{'aligned' if args.aligned else 'spread'} frame clocks  "
-            f"bare={bare:.1f} fps  load average now {os.getloadavg()[0]:.2f}"
+            f"bare (all cores)={bare:.1f} fps  load average now {os.getloadavg()[0]:.2f}"
         )
         print(
-            "| N | offered fps | served fps | served / bare | RTT p50 ms | p95 | p99 "
+            "| N | offered fps | served fps | served / bare (all cores) | RTT p50 ms | p95 | p99 "
             "| server latency p95 ms | server track p50 ms | dropped / sent "
             "| server CPU (cores) | of it event loop | client CPU (cores) | steady RTT p95 ms "
             "| steady dropped / sent | CPU steal |"

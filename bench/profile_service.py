@@ -71,9 +71,26 @@ def stage_of(frames: list[str]) -> str:
     return "other"
 
 
-def parse(path: Path, server_pid: int) -> dict[str, Counter[str]]:
-    """Samples per stage, per role (``event loop``, ``compute``), from py-spy raw output."""
-    roles: dict[str, Counter[str]] = {"event loop": Counter(), "compute": Counter()}
+def nice_of(pid: int) -> int:
+    """A process's nice value (``/proc/PID/stat``), 0 when it is gone."""
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[16])
+    except (OSError, IndexError, ValueError):
+        return 0
+
+
+def children_of(pid: int) -> list[int]:
+    """Direct children of ``pid``."""
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        out += [int(c) for c in (task / "children").read_text().split()]
+    return out
+
+
+def parse(path: Path, server_pid: int, detect_pids: set[int]) -> dict[str, Counter[str]]:
+    """Samples per stage, per role (event loop, compute, detection), from py-spy raw output."""
+    roles: dict[str, Counter[str]] = {"event loop": Counter(), "compute": Counter(),
+                                      "detection": Counter()}  # fmt: skip
     for line in path.read_text().splitlines():
         stack, _, count = line.rpartition(" ")
         if not stack:
@@ -81,7 +98,8 @@ def parse(path: Path, server_pid: int) -> dict[str, Counter[str]]:
         frames = stack.split(";")
         procs = [f for f in frames if f.startswith("process ")]
         pid = int(procs[-1].split()[1].split(":")[0]) if procs else 0
-        role = "event loop" if pid == server_pid else "compute"
+        role = ("event loop" if pid == server_pid else
+                "detection" if pid in detect_pids else "compute")  # fmt: skip
         roles[role][stage_of([f for f in frames if not f.startswith("process ")])] += int(count)
     return roles
 
@@ -111,28 +129,34 @@ def main() -> int:
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
         time.sleep(0.5)
+        kids = children_of(proc.pid)
+        detect_pids = {k for k in kids if nice_of(k) > nice_of(proc.pid)}
         cpu_tree0, cpu_loop0 = bs.tree_cpu_seconds(proc.pid), bs.proc_cpu_seconds(proc.pid)
+        cpu_det0 = sum(bs.proc_cpu_seconds(k) for k in detect_pids)
         st0, _ = bs.steal_fraction_since(None)
         r = asyncio.run(bs.load(url, jpegs, args.sessions, duration - 1.0))
         cpu_loop = bs.proc_cpu_seconds(proc.pid) - cpu_loop0
-        cpu_compute = bs.tree_cpu_seconds(proc.pid) - cpu_tree0 - cpu_loop
+        cpu_det = sum(bs.proc_cpu_seconds(k) for k in detect_pids) - cpu_det0
+        cpu_compute = bs.tree_cpu_seconds(proc.pid) - cpu_tree0 - cpu_loop - cpu_det
         _, steal = bs.steal_fraction_since(st0)
         sampler.wait(60)
     finally:
         proc.terminate()
         proc.wait(20)
-    roles = parse(raw, proc.pid)
+    roles = parse(raw, proc.pid, detect_pids)
     n = max(1, r["done"])
-    cpu = {"event loop": cpu_loop, "compute": cpu_compute}
+    cpu = {"event loop": cpu_loop, "compute": cpu_compute, "detection": cpu_det}
     print(
         f"{args.sessions} sessions x 25 fps for {duration - 1:g} s: {r['done']} frames served, "
         f"{r['dropped']} dropped; load average {os.getloadavg()[0]:.2f}, steal {steal:.0%}; "
-        f"server CPU {1000 * (cpu_loop + cpu_compute) / n:.2f} ms per served frame"
+        f"server CPU {1000 * (cpu_loop + cpu_compute + cpu_det) / n:.2f} ms per served frame"
     )
     print()
     print("| process | stage | share of the process's samples | CPU ms per served frame |")
     print("|---|---|---|---|")
     for role, counts in roles.items():
+        if not counts:
+            continue
         total = sum(counts.values()) or 1
         for stage, k in counts.most_common():
             ms = 1000.0 * cpu[role] * k / total / n

@@ -627,7 +627,7 @@ class ProcessHost:
     (:meth:`TrackingSession.export_state`, ~0.5 ms) and back home once its frames are
     ordinary again. The ordinary frames of every other session never wait behind a
     detection (tens of ms at 640x480), and the kernel runs them before the detection
-    process whenever both want a core.
+    process whenever both want a core. Uploads (batch work) are tracked there too.
     """
 
     def __init__(
@@ -746,8 +746,22 @@ class ProcessHost:
     async def open_upload(
         self, jid: str, paths: list[Path], max_pixels: int
     ) -> tuple[UploadHandle, int | None, float]:
-        """Open an upload in the least-loaded child (it reads the saved files itself)."""
-        child, (n_total, fps) = await self._place(_child_upload_open, jid, paths, max_pixels)
+        """Open an upload where it is tracked (it reads the saved files itself).
+
+        With a detection process, uploads run there: they are batch work at the lower CPU
+        priority, so a long upload never slows the live sessions down; without one, in the
+        least-loaded child.
+        """
+        if self.detector is not None:
+            child = await self._detector()
+            child.n_sessions += 1
+            try:
+                n_total, fps = await child.call(_child_upload_open, jid, paths, max_pixels)
+            except BaseException:
+                child.n_sessions -= 1
+                raise
+        else:
+            child, (n_total, fps) = await self._place(_child_upload_open, jid, paths, max_pixels)
         return UploadHandle(self, jid, None, child), n_total, fps
 
     async def close_upload(self, handle: UploadHandle) -> None:

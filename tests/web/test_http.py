@@ -71,7 +71,8 @@ def test_upload_runs_in_a_compute_process_like_in_a_thread(app_factory, clip_fra
         with TestClient(app) as c:
             r = c.post("/v1/track/file", files=files, data={"options": json.dumps(opts)})
             if kw.get("compute") == "process":  # the upload was counted and released there
-                assert sum(ch.n_sessions for ch in app.state.host.children) == 0
+                host = app.state.host
+                assert sum(ch.n_sessions for ch in [*host.children, host.detector]) == 0
         out = [x for x in _lines(r) if x["type"] != "progress"]
         for x in out:
             x.pop("track_ms", None)
