@@ -522,7 +522,7 @@ class _Channel(asyncio.Protocol):
             (n,) = _LEN.unpack_from(buf, pos)
             if end - pos - 4 < n:
                 break
-            cid, ok, value = pickle.loads(memoryview(buf)[pos + 4 : pos + 4 + n])
+            cid, ok, value = pickle.loads(bytes(buf[pos + 4 : pos + 4 + n]))
             pos += 4 + n
             fut = pending.get(cid)
             if fut is not None and not fut.done():
@@ -649,6 +649,7 @@ class ProcessHost:
         self.detector = _Child(self._ctx, model_path, detect_nice) if n_detect else None
         self.heavy_pixels = heavy_pixels
         self.n_moves = 0
+        self._replacing = asyncio.Lock()
 
     async def start(self) -> None:
         """Wait until every child has loaded the model."""
@@ -657,24 +658,29 @@ class ProcessHost:
 
     async def _least_loaded(self) -> _Child:
         """The live child holding the fewest sessions and uploads (dead ones replaced first)."""
-        for i, c in enumerate(self.children):
-            if not c.alive:
-                log.warning("compute process %d exited (%s); starting a new one", i,
-                            c.proc.exitcode)
-                c.close(0.1)
-                fresh = _Child(self._ctx, self._model_path)
-                self.children[i] = fresh
-                await fresh.start()
+        if not all(c.alive for c in self.children):
+            async with self._replacing:  # one replacement, however many sessions notice
+                for i, c in enumerate(self.children):
+                    if not c.alive:
+                        log.warning("compute process %d exited (%s); starting a new one", i,
+                                    c.proc.exitcode)
+                        c.close(0.1)
+                        fresh = _Child(self._ctx, self._model_path)
+                        await fresh.start()
+                        self.children[i] = fresh
         return min(self.children, key=lambda c: c.n_sessions)
 
     async def _detector(self) -> _Child:
         assert self.detector is not None
         if not self.detector.alive:
-            log.warning("detection process exited (%s); starting a new one",
-                        self.detector.proc.exitcode)
-            self.detector.close(0.1)
-            self.detector = _Child(self._ctx, self._model_path, self._detect_nice)
-            await self.detector.start()
+            async with self._replacing:
+                if not self.detector.alive:
+                    log.warning("detection process exited (%s); starting a new one",
+                                self.detector.proc.exitcode)
+                    self.detector.close(0.1)
+                    fresh = _Child(self._ctx, self._model_path, self._detect_nice)
+                    await fresh.start()
+                    self.detector = fresh
         return self.detector
 
     async def _place(self, fn: Any, *args: Any) -> tuple[_Child, Any]:
@@ -706,9 +712,8 @@ class ProcessHost:
         """Move a session's state from where it is to ``dst`` (raises ComputeLost)."""
         assert h.where is not None
         state = await h.where.call(_child_export, h.sid)
-        h.where = None
+        h.where = dst  # from now on a close drops it there (the channel keeps the order)
         await dst.call(_child_import, h.sid, state)
-        h.where = dst
         self.n_moves += 1
 
     async def track(self, h: SessionHandle, frame: Frame) -> Served:
