@@ -268,6 +268,89 @@ async def one_session(
         out.setdefault("reply_times", {}).setdefault(role, []).append(reply_times)
 
 
+async def lean_session(
+    url: str, jpegs: list[bytes], seconds: float, out: dict, phase: float = 0.0,
+    delay: float = 0.0, role: str = "",
+) -> None:
+    """:func:`one_session` with a minimal load generator instead of the real client: the
+    ``websockets`` client, ``json.loads`` of each reply and nothing else (no pydantic, no
+    resume bookkeeping), so that less of the shared CPU goes to the load generator."""
+    import json
+
+    from websockets.asyncio.client import connect
+
+    from service.web.protocol import pack_frame
+
+    if delay:
+        await asyncio.sleep(delay)
+    hello = {"type": "hello", "protocol": 1, "frame": {"encoding": "jpeg"}, "mode": "live",
+             "fps": 25, "outputs": {"json": True, "fba": True}}  # fmt: skip
+    async with connect(url, compression=None, max_size=None) as ws:
+        await ws.send(json.dumps(hello))
+        ready = json.loads(await ws.recv())
+        if ready.get("fba_header_bytes"):
+            await ws.recv()
+        sent_at: dict[int, float] = {}
+        rtt: list[float] = []
+        steady_rtt: list[float] = []
+        server_lat: list[float] = []
+        track_ms: list[float] = []
+        replied: set[int] = set()
+        reply_times: list[float] = []
+        end: dict = {}
+
+        async def recv() -> None:
+            while True:
+                msg = await ws.recv()
+                if isinstance(msg, bytes):
+                    continue
+                obj = json.loads(msg)
+                kind = obj.get("type")
+                if kind == "frame":
+                    now = time.perf_counter()
+                    reply_times.append(now)
+                    seq = obj["seq"]
+                    replied.add(seq)
+                    ms = (now - sent_at[seq]) * 1000.0
+                    rtt.append(ms)
+                    if seq >= STEADY_AFTER:
+                        steady_rtt.append(ms)
+                    server_lat.append(obj["latency_ms"])
+                    track_ms.append(obj["track_ms"])
+                elif kind == "end":
+                    end.update(obj)
+                    return
+
+        rt = asyncio.create_task(recv())
+        t0 = time.perf_counter() + phase
+        i = 0
+        while (now := time.perf_counter()) - t0 < seconds:
+            due = t0 + i / 25.0
+            if due > now:
+                await asyncio.sleep(due - now)
+            sent_at[i] = time.perf_counter()
+            await ws.send(pack_frame(i, round(i * 40), jpegs[i % len(jpegs)]))
+            i += 1
+        await ws.send(json.dumps({"type": "end"}))
+        await rt
+    out.setdefault("steady_rtt", []).extend(steady_rtt)
+    out["steady_sent"] = out.get("steady_sent", 0) + max(0, i - STEADY_AFTER)
+    out["steady_dropped"] = out.get("steady_dropped", 0) + sum(
+        1 for q in range(STEADY_AFTER, i) if q not in replied)
+    out.setdefault("rtt", []).extend(rtt)
+    out.setdefault("srv", []).extend(server_lat)
+    out.setdefault("track", []).extend(track_ms)
+    out["sent"] = out.get("sent", 0) + i
+    out["done"] = out.get("done", 0) + end.get("n_frames", 0)
+    out["dropped"] = out.get("dropped", 0) + end.get("n_dropped", 0)
+    out.setdefault("reply_times", {}).setdefault(role, []).append(reply_times)
+
+
+#: The session function of the load generator (``--client``).
+SESSION = {"track": one_session, "lean": lean_session}
+_session = one_session
+
+
 async def load(
     url: str, jpegs: list[bytes], n: int, seconds: float, aligned: bool = False
 ) -> dict:
@@ -276,7 +359,7 @@ async def load(
     out: dict = {}
     t0 = time.perf_counter()
     phases = [0.0 if aligned else k / (25.0 * n) for k in range(n)]
-    await asyncio.gather(*(one_session(url, jpegs, seconds, out, ph) for ph in phases))
+    await asyncio.gather(*(_session(url, jpegs, seconds, out, ph) for ph in phases))
     out["wall"] = time.perf_counter() - t0
     return out
 
@@ -291,16 +374,16 @@ async def load_with_joins(
     out: dict = {}
     joiners: dict = {}
     t0 = time.perf_counter()
-    tasks = [one_session(url, jpegs, seconds, out, k / (25.0 * n), role="base")
+    tasks = [_session(url, jpegs, seconds, out, k / (25.0 * n), role="base")
              for k in range(n)]  # fmt: skip
     if join_every:
         k = 1
         while k * join_every < seconds - 1.0:
-            tasks.append(one_session(url, jpegs, seconds - k * join_every, joiners, 0.0,
-                                     delay=k * join_every, role="joiner"))  # fmt: skip
+            tasks.append(_session(url, jpegs, seconds - k * join_every, joiners, 0.0,
+                                  delay=k * join_every, role="joiner"))  # fmt: skip
             k += 1
     for _ in range(burst):
-        tasks.append(one_session(url, jpegs, 3.0, joiners, 0.0, delay=burst_at, role="joiner"))
+        tasks.append(_session(url, jpegs, 3.0, joiners, 0.0, delay=burst_at, role="joiner"))
     await asyncio.gather(*tasks)
     out["wall"] = time.perf_counter() - t0
     out["joiners"] = joiners
@@ -371,7 +454,12 @@ def main() -> int:
     ap.add_argument("--detect-processes", type=int, choices=[0, 1], default=None,
                     help="FACETRACK_DETECT_PROCESSES of the server (default: its default, 1)")
     ap.add_argument("--no-bare", action="store_true", help="skip the bare measurements")
+    ap.add_argument("--client", choices=sorted(SESSION), default="track",
+                    help="load generator: the real TrackClient (default) or a lean one "
+                    "(websockets + json.loads) that leaves more of the shared CPU to the server")
     args = ap.parse_args()
+    global _session
+    _session = SESSION[args.client]
     jpegs = load_jpegs(100)
     if args.join_every or args.burst:
         print(f"detect_processes={args.detect_processes}  seconds={args.seconds:g}  "
@@ -432,6 +520,7 @@ def main() -> int:
         print()
         print(
             f"compute={compute}  workers={workers}  seconds={args.seconds:g}  "
+            f"client={args.client}  "
             f"{'aligned' if args.aligned else 'spread'} frame clocks  "
             f"bare (all cores)={bare:.1f} fps  load average now {os.getloadavg()[0]:.2f}"
         )
