@@ -57,8 +57,13 @@ class TrackerOptions:
         A detection's fitted mesh must overlap its box by this IoU to be considered.
     rotated_search_every : int
         When the finder has nothing, every this many searches the cascade also looks at
-        the full-resolution frame, upright and rotated by ±25° (small or tilted faces);
-        0 disables it.
+        the frame at full resolution (up to ``max_detect_side``), upright and rotated by
+        ±25° (small or tilted faces); 0 disables it.
+    max_detect_side : int
+        That search runs on a copy reduced so its longer side is at most this many
+        pixels, so its cost is bounded by this size however large the frame (a 3840x2160
+        frame costs what a 640x480 one does; faces from about 24 / ``max_detect_side`` of
+        the frame's longer side up are found).
     """
 
     mode: str = "default"
@@ -73,6 +78,7 @@ class TrackerOptions:
     start_scales: tuple[float, ...] = (0.85, 1.0, 1.18)
     min_box_agreement: float = 0.3
     rotated_search_every: int = 3
+    max_detect_side: int = 640
 
     def __post_init__(self) -> None:
         if self.mode not in ("default", "paper"):
@@ -83,6 +89,8 @@ class TrackerOptions:
             raise ValueError(f"colour must be 'rgb' or 'grey', got {self.colour!r}")
         if self.calibration_frames < 0 or self.max_bad_frames < 1 or self.lost_after_frames < 1:
             raise ValueError("calibration_frames >= 0, max_bad_frames and lost_after_frames >= 1")
+        if self.max_detect_side < 48:
+            raise ValueError(f"max_detect_side must be >= 48, got {self.max_detect_side}")
 
 
 @dataclass(frozen=True)
@@ -419,13 +427,22 @@ class Tracker:
         self._n_searches += 1
         if not boxes and self.options.rotated_search_every and (
                 self._n_searches % self.options.rotated_search_every == 1):
-            from .detect import DetectorOptions, detect_cascade, detect_cascade_rotated
+            from .detect import (
+                DetectorOptions,
+                detect_cascade,
+                detect_cascade_rotated,
+            )
+            from .detect import _downscale as downscale
+            from .detect import _scale_box as scale_box
 
-            # the finder's cascade works on a reduced frame; look harder: full resolution,
-            # upright and tilted
-            fine = DetectorOptions(cascade_max_side=max(48, *image.shape[:2]))
-            boxes = (detect_cascade(image, fine)
-                     or detect_cascade_rotated(image, options=fine))[: self.options.max_candidates]
+            # the finder's cascade works on a reduced frame; look harder: full resolution
+            # (bounded by max_detect_side), upright and tilted
+            grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+            small, k = downscale(grey, self.options.max_detect_side)
+            fine = DetectorOptions(cascade_max_side=max(48, *small.shape[:2]))
+            found = (detect_cascade(small, fine)
+                     or detect_cascade_rotated(small, options=fine))[: self.options.max_candidates]
+            boxes = [scale_box(b, k) for b in found]
         cands = [] if current is None else [current]
         for b in boxes:
             for k in self.options.start_scales:

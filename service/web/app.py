@@ -29,11 +29,14 @@ import cv2
 from fastapi import FastAPI, HTTPException, Request, WebSocket
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from starlette.background import BackgroundTask
+from starlette.types import ASGIApp, Receive, Scope, Send
 from starlette.websockets import WebSocketDisconnect
 
 from service.session import SessionFrame, SessionOptions
 
 from .compute import (
+    IMAGE_SUFFIXES,
     ComputeLost,
     Frame,
     ProcessHost,
@@ -41,7 +44,7 @@ from .compute import (
     ThreadHost,
     UploadHandle,
 )
-from .frames import FrameError, FrameSpec, check_payload
+from .frames import FrameError, FrameSpec, check_payload, sniff_upload
 from .metrics import CONTENT_TYPE_LATEST, Metrics
 from .protocol import (
     PROTOCOL_VERSION,
@@ -168,6 +171,8 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
     )
     app.state.settings = settings
     app.state.metrics = metrics
+    if settings.protect_docs_metrics and settings.api_keys:
+        app.add_middleware(DocsMetricsKey, api_keys=settings.api_keys)
     app.state.gate = _Gate(settings.max_sessions)
     app.state.ready = False
 
@@ -211,15 +216,31 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
         length = int(request.headers.get("content-length") or 0)
         if length > settings.max_upload_bytes:
             raise HTTPException(413, f"upload of {length} bytes; limit {settings.max_upload_bytes}")
+        # a body that stalls for body_timeout_s is answered 408 (slow-body connections)
+        request = Request(request.scope, _timed_receive(request.receive, settings.body_timeout_s))
         tmp = tempfile.TemporaryDirectory(prefix="facetrack-upload-")
+        job: UploadHandle | None = None
         try:
             paths, options = await _save_upload(request, Path(tmp.name), settings)
+            opened = await _open_upload(app, paths, options)
         except BaseException:
             tmp.cleanup()
             raise
+        if isinstance(opened, bytes):  # refused before any frame: one error line
+            tmp.cleanup()
+            return StreamingResponse(iter([opened]), media_type="application/x-ndjson")
+        job = opened[0]
         metrics.uploads.inc()
+
+        async def cleanup() -> None:  # also when the stream never starts (client gone)
+            with contextlib.suppress(Exception):
+                await asyncio.shield(job.close())
+            tmp.cleanup()
+
         return StreamingResponse(
-            _upload_stream(app, paths, options, tmp), media_type="application/x-ndjson"
+            _upload_stream(app, opened, options, tmp),
+            media_type="application/x-ndjson",
+            background=BackgroundTask(cleanup),
         )
 
     return app
@@ -292,8 +313,11 @@ class _Connection:
         await self._send(ErrorReply(code=code, message=message, seq=seq).model_dump_json())
 
     async def _close(self, code: int, reason: str) -> None:
+        # a client that is not reading (4009) cannot take the close frame either: do not wait
+        # for it (the connection's protocol then aborts the transport)
+        wait = 0.1 if code == CloseCode.NOT_READING else 1.0
         with contextlib.suppress(Exception):
-            async with asyncio.timeout(1.0):
+            async with asyncio.timeout(wait):
                 await self.ws.close(code=code, reason=reason.encode()[:120].decode(errors="ignore"))
 
     # -- lifecycle -----------------------------------------------------------------------
@@ -395,10 +419,18 @@ class _Connection:
     async def _start(self, hello: Hello) -> None:
         self.hello = hello
         self.spec = FrameSpec(
-            hello.frame.encoding, hello.frame.width, hello.frame.height, self.settings.max_pixels
+            hello.frame.encoding,
+            hello.frame.width,
+            hello.frame.height,
+            self.settings.max_pixels,
+            self.settings.max_jpeg_scans,
         )
         options = session_options(hello.fps, hello.fba, hello.calibration)
-        self.session = await self.host.open(uuid.uuid4().hex, options)
+        try:
+            self.session = await self.host.open(uuid.uuid4().hex, options)
+        except ValueError as exc:  # the tracker refused an option: the calibration
+            field = "calibration" if hello.calibration is not None else "hello"
+            await self._refuse(CloseCode.BAD_HELLO, f"bad hello: {field}: {exc}", "bad_hello")
         header = b""
         if hello.resume is not None:
             r = hello.resume
@@ -574,7 +606,7 @@ class _Connection:
                 m.reinits.inc()
             latency_ms = (time.perf_counter() - frame.t_recv) * 1000.0
             m.latency.observe(latency_ms / 1000.0)
-            reply = self._reply(hello, frame, out.frame, latency_ms)
+            reply = self._reply(hello, frame, out.frame, out.track_ms, latency_ms)
             fba = out.frame.chunk if hello.outputs.fba else b""
             await self._send(reply, fba)
             cal = out.calibration
@@ -582,7 +614,9 @@ class _Connection:
                 self.calibration = cal
                 await self._send(CalibrationReply(calibration=cal).model_dump_json())
 
-    def _reply(self, hello: Hello, frame: Frame, sf: SessionFrame, latency_ms: float) -> str:
+    def _reply(
+        self, hello: Hello, frame: Frame, sf: SessionFrame, track_ms: float, latency_ms: float
+    ) -> str:
         r = sf.result
         o = hello.outputs
         d = r.to_json(with_points=o.points) if (o.json_params or o.points) else {}
@@ -597,7 +631,7 @@ class _Connection:
             n_iters=r.n_iters if o.json_params else None,
             converged=r.converged if o.json_params else None,
             points=d.get("points") if o.points else None,  # type: ignore[arg-type]
-            track_ms=round(sf.track_ms, 3),
+            track_ms=round(track_ms, 3),  # decode + track + FAPs + FBA
             latency_ms=round(latency_ms, 3),
             n_dropped=self.n_dropped,
             fba_bytes=len(sf.chunk) if o.fba else 0,
@@ -671,21 +705,86 @@ _UPLOAD_OPENAPI: dict[str, Any] = {
 }
 
 
+def _key_of(headers: Any) -> str | None:
+    """The API key a request carries: ``X-API-Key``, ``Bearer`` or Basic (key as password)."""
+    key = headers.get("x-api-key")
+    if key is not None:
+        return str(key)
+    auth = str(headers.get("authorization", ""))
+    scheme, _, value = auth.partition(" ")
+    if scheme.lower() == "bearer":
+        return value.strip()
+    if scheme.lower() == "basic":
+        with contextlib.suppress(ValueError, UnicodeDecodeError):
+            return base64.b64decode(value.strip(), validate=True).decode().partition(":")[2]
+    return None
+
+
 def _check_http_key(settings: WebSettings, request: Request) -> None:
     if not settings.api_keys:
         return
-    key = request.headers.get("x-api-key")
-    auth = request.headers.get("authorization", "")
-    if key is None and auth.lower().startswith("bearer "):
-        key = auth[7:].strip()
-    if key not in settings.api_keys:
+    if _key_of(request.headers) not in settings.api_keys:
         raise HTTPException(401, "missing or unknown API key (X-API-Key header)")
+
+
+#: Paths :class:`DocsMetricsKey` protects (``FACETRACK_PROTECT_DOCS_METRICS``).
+PROTECTED_PATHS = ("/metrics", "/docs", "/redoc", "/openapi.json")
+
+
+class DocsMetricsKey:
+    """ASGI middleware: ``/metrics`` and the OpenAPI docs need an API key.
+
+    Any path equal to or under :data:`PROTECTED_PATHS` answers 401 (with
+    ``WWW-Authenticate: Basic``, so a browser asks for the key as a password) unless the
+    request carries an accepted key. Everything else passes through untouched.
+    """
+
+    def __init__(self, app: ASGIApp, api_keys: frozenset[str]) -> None:
+        self.app = app
+        self.api_keys = api_keys
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and _protected(scope.get("path", "")):
+            from starlette.datastructures import Headers
+
+            if _key_of(Headers(scope=scope)) not in self.api_keys:
+                response = JSONResponse(
+                    {"detail": "API key required (X-API-Key, Bearer, or Basic password)"},
+                    status_code=401,
+                    headers={"WWW-Authenticate": 'Basic realm="facetrack"'},
+                )
+                await response(scope, receive, send)
+                return
+        await self.app(scope, receive, send)
+
+
+def _protected(path: str) -> bool:
+    return any(path == p or path.startswith(p + "/") for p in PROTECTED_PATHS)
+
+
+def _timed_receive(receive: Receive, timeout_s: float) -> Receive:
+    """``receive`` that answers 408 when the client sends nothing for ``timeout_s``."""
+
+    async def timed() -> Any:
+        try:
+            async with asyncio.timeout(timeout_s):
+                return await receive()
+        except TimeoutError:
+            raise HTTPException(408, f"upload body stalled for {timeout_s:g} s") from None
+
+    return timed
 
 
 async def _save_upload(
     request: Request, folder: Path, settings: WebSettings
 ) -> tuple[list[Path], UploadOptions]:
-    """Write the uploaded files to ``folder``; returns their paths (in order) and options."""
+    """Write the uploaded files to ``folder``; returns their paths (in order) and options.
+
+    Raises
+    ------
+    HTTPException
+        413 (too large), 422 (bad options, no files), 408 (the body stalled).
+    """
     paths: list[Path] = []
     total = 0
     async with request.form(max_files=settings.max_upload_frames) as form:
@@ -713,28 +812,65 @@ async def _save_upload(
     return paths, options
 
 
+_Opened = tuple[UploadHandle, int | None, float, float, bytes]
+
+
+async def _open_upload(app: FastAPI, paths: list[Path], options: UploadOptions) -> _Opened | bytes:
+    """Open an upload's frames and session before the response starts.
+
+    Returns the job, frame count (or None), the video's fps, the fps used and the FBA header;
+    or one NDJSON error line (``bad_upload``, ``too_many_pixels``) when the files are not
+    a video or images the service tracks.
+
+    Raises
+    ------
+    HTTPException
+        422 when the options cannot be used (a calibration the tracker refuses).
+    """
+    settings: WebSettings = app.state.settings
+    host: ThreadHost | ProcessHost = app.state.host
+    if len(paths) == 1 and paths[0].suffix not in IMAGE_SUFFIXES:  # a video, by its content
+        with paths[0].open("rb") as f:
+            if sniff_upload(f.read(512)) is None:
+                return _line({"type": "error", "code": "bad_upload",
+                              "message": "not a video or image file (recognised: mp4/mov, "
+                              "mkv/webm, avi, mpeg, flv, ogg, y4m, gif, h264; jpeg, png, bmp, "
+                              "pgm/ppm, tiff)"})  # fmt: skip
+    try:
+        # decoding and tracking run where the sessions do (a compute process by default)
+        job, n_total, video_fps = await host.open_upload(
+            uuid.uuid4().hex, paths, settings.max_pixels
+        )
+    except FrameError as exc:
+        return _line({"type": "error", "code": str(exc.code), "message": str(exc)})
+    except ValueError as exc:
+        return _line({"type": "error", "code": "bad_upload", "message": str(exc)})
+    fps = options.fps or video_fps or 25.0
+    try:
+        header = await job.start(session_options(fps, options.fba, options.calibration))
+    except ValueError as exc:
+        with contextlib.suppress(Exception):
+            await asyncio.shield(job.close())
+        field = "calibration" if options.calibration is not None else "options"
+        raise HTTPException(422, f"bad options: {field}: {exc}") from None
+    except BaseException:
+        with contextlib.suppress(Exception):
+            await asyncio.shield(job.close())
+        raise
+    return job, n_total, video_fps, fps, header
+
+
 async def _upload_stream(
-    app: FastAPI, paths: list[Path], options: UploadOptions, tmp: tempfile.TemporaryDirectory[str]
+    app: FastAPI, opened: _Opened, options: UploadOptions, tmp: tempfile.TemporaryDirectory[str]
 ) -> AsyncIterator[bytes]:
     settings: WebSettings = app.state.settings
     metrics: Metrics = app.state.metrics
-    host: ThreadHost | ProcessHost = app.state.host
-    job: UploadHandle | None = None
+    job, n_total, _, fps, header = opened
     try:
-        try:
-            # decoding and tracking run where the sessions do (a compute process by default)
-            job, n_total, video_fps = await host.open_upload(
-                uuid.uuid4().hex, paths, settings.max_pixels
-            )
-        except (ValueError, FrameError) as exc:
-            yield _line({"type": "error", "code": "bad_upload", "message": str(exc)})
-            return
-        fps = options.fps or video_fps or 25.0
         limit = min(options.max_frames or settings.max_upload_frames, settings.max_upload_frames)
         if n_total is not None:
             n_total = min(n_total, limit)
-        opts = session_options(fps, options.fba, options.calibration)
-        chunks: deque[bytes] = deque([await job.start(opts)])
+        chunks: deque[bytes] = deque([header])
         yield _line(UploadProgress(n_done=0, n_total=n_total).model_dump())
         last_progress = time.perf_counter()
         i = 0
@@ -742,7 +878,10 @@ async def _upload_stream(
             try:
                 step = await job.step(i, fps, options.points)
             except (ValueError, FrameError) as exc:
-                yield _line({"type": "error", "code": "bad_frame", "seq": i, "message": str(exc)})
+                # the WebSocket's codes (too_many_pixels, undecodable, ...); bad_frame else
+                code = str(exc.code) if isinstance(exc, FrameError) else "bad_frame"
+                metrics.frame_errors.labels(code=code).inc()
+                yield _line({"type": "error", "seq": i, "code": code, "message": str(exc)})
                 i += 1
                 continue
             if step is None:
@@ -778,9 +917,8 @@ async def _upload_stream(
         metrics.compute_lost.inc()
         yield _line({"type": "error", "code": "compute_lost", "message": str(exc)})
     finally:
-        if job is not None:
-            with contextlib.suppress(Exception):
-                await asyncio.shield(job.close())  # releases the VideoCapture
+        with contextlib.suppress(Exception):
+            await asyncio.shield(job.close())  # releases the VideoCapture
         tmp.cleanup()
 
 

@@ -9,7 +9,16 @@ import tempfile
 
 from .settings import settings_from_env
 
-__all__ = ["register"]
+__all__ = ["register", "MALLOC_MMAP_THRESHOLD", "WS_PING_INTERVAL_S", "WS_PING_TIMEOUT_S"]
+
+#: The server pings every WebSocket this often and drops one whose pong does not come back
+#: within the timeout (docs/protocol.md, "Keepalive").
+WS_PING_INTERVAL_S = 20.0
+WS_PING_TIMEOUT_S = 20.0
+#: Allocations from this size up get their own mapping, returned to the system when freed
+#: (glibc otherwise raises its threshold to the largest block freed, up to 32 MiB: after a
+#: few 3840x2160 frames every frame buffer came from a heap that never shrinks again).
+MALLOC_MMAP_THRESHOLD = 1 << 20
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -60,18 +69,39 @@ def _serve(args: argparse.Namespace) -> int:
         # One core per compute process (or worker); keep BLAS/OpenMP from oversubscribing.
         for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             os.environ.setdefault(var, "1")
+    _bound_malloc()
     if settings.workers > 1:
         if not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
             os.environ["PROMETHEUS_MULTIPROC_DIR"] = tempfile.mkdtemp(prefix="facetrack-prom-")
+    from .edges import HttpProtocol, WebSocketProtocol
+
     uvicorn.run(
         "service.web.app:app_factory",
         factory=True,
         host=settings.host,
         port=settings.port,
         workers=settings.workers,
+        # header size limit, header timeout (431/408), no lingering on unread WebSockets
+        http=HttpProtocol,
+        ws=WebSocketProtocol,
         ws_max_size=settings.max_message_bytes,
         ws_per_message_deflate=settings.ws_deflate,
+        ws_ping_interval=WS_PING_INTERVAL_S,
+        ws_ping_timeout=WS_PING_TIMEOUT_S,
         log_level=args.log_level,
         timeout_graceful_shutdown=5,
     )
     return 0
+
+
+def _bound_malloc() -> None:
+    """Keep large frame buffers out of the heap, in this process and the ones it starts."""
+    import ctypes
+
+    # children (uvicorn workers, compute processes) read it when they start
+    os.environ.setdefault("MALLOC_MMAP_THRESHOLD_", str(MALLOC_MMAP_THRESHOLD))
+    threshold = int(os.environ["MALLOC_MMAP_THRESHOLD_"])
+    try:
+        ctypes.CDLL("libc.so.6").mallopt(-3, threshold)  # M_MMAP_THRESHOLD, this process
+    except (OSError, AttributeError):  # not glibc
+        pass

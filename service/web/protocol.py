@@ -98,6 +98,7 @@ class ErrorCode(StrEnum):
     EXPECTED_BINARY = "expected_binary"  # a text message that is not a control message
     BAD_HEADER = "bad_header"  # the image's own header is missing or not the hello's encoding
     TOO_MANY_PIXELS = "too_many_pixels"  # the image header claims more than ``max_pixels``
+    TOO_COMPLEX = "too_complex"  # decoding it would cost more than the per-frame bound
     WRONG_SIZE = "wrong_size"  # raw frame of the wrong byte count, or dims differ from hello
     UNDECODABLE = "undecodable"  # the codec could not decode the image (corrupt, truncated)
     TIMESTAMP_BACKWARDS = "timestamp_backwards"  # timestamp_ms not above the previous frame's

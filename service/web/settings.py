@@ -67,6 +67,23 @@ class WebSettings:
         feeding the compute processes; more only with ``thread`` compute).
     host, port : str, int
         Where ``facetrack serve`` listens.
+    max_header_bytes : int
+        Largest request line + headers of an HTTP request (also a WebSocket handshake);
+        more is answered 431 and the connection closed (``facetrack serve``'s protocol).
+    header_timeout_s : float
+        The request line and headers must arrive within this many seconds of the connection
+        opening (or of the previous response's end); else 408 and close (slowloris, idle
+        connections without a request).
+    body_timeout_s : float
+        An upload whose body sends nothing for this long is answered 408.
+    max_jpeg_scans : int
+        Most scans of a progressive JPEG frame (each costs a pass over the whole image);
+        more is refused with ``too_complex``.
+    protect_docs_metrics : bool
+        ``/metrics``, ``/docs``, ``/redoc`` and ``/openapi.json`` need an API key too (when
+        ``api_keys`` is set): ``X-API-Key``, ``Authorization: Bearer`` or HTTP Basic with the
+        key as password (what a browser prompts for). ``/healthz`` and ``/readyz`` are
+        always open.
     """
 
     api_keys: frozenset[str] = field(default_factory=frozenset)
@@ -87,6 +104,11 @@ class WebSettings:
     workers: int = 1
     host: str = "127.0.0.1"
     port: int = 8000
+    max_header_bytes: int = 64 * 1024
+    header_timeout_s: float = 10.0
+    body_timeout_s: float = 30.0
+    max_jpeg_scans: int = 16
+    protect_docs_metrics: bool = False
 
     def __post_init__(self) -> None:
         for name in (
@@ -98,12 +120,14 @@ class WebSettings:
             "max_upload_bytes",
             "max_upload_frames",
             "workers",
+            "max_header_bytes",
+            "max_jpeg_scans",
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"FACETRACK_{name.upper()} must be at least 1")
         if self.compute_processes < 0:
             raise ValueError("FACETRACK_COMPUTE_PROCESSES must be 0 (one per CPU) or more")
-        for name in ("idle_timeout_s", "send_timeout_s"):
+        for name in ("idle_timeout_s", "send_timeout_s", "header_timeout_s", "body_timeout_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"FACETRACK_{name.upper()} must be positive")
         if self.compute not in ("thread", "process"):
@@ -137,7 +161,7 @@ def settings_from_env(environ: Mapping[str, str] | None = None) -> WebSettings:
                 kwargs[f.name] = frozenset(k.strip() for k in raw.split(",") if k.strip())
             elif f.name == "model_path":
                 kwargs[f.name] = Path(raw)
-            elif f.name == "ws_deflate":
+            elif f.type in ("bool", bool):
                 low = raw.strip().lower()
                 if low not in ("1", "true", "yes", "on", "0", "false", "no", "off"):
                     raise ValueError("expected 1/true/yes/on or 0/false/no/off")

@@ -1,0 +1,186 @@
+"""HTTP and WebSocket connection edges: uvicorn protocols with the service's limits.
+
+uvicorn's httptools protocol reads a request's headers without a size limit (llhttp hands the
+value over in pieces that are concatenated, so a 50 MB header costs seconds of event-loop
+time) and keeps a connection that never completes its request open for ever. Its WebSocket
+protocol closes a connection with ``transport.close()``, which waits for the write buffer to
+drain: a client that stopped reading keeps its descriptor and megabytes of kernel buffers.
+``facetrack serve`` runs uvicorn with the two protocol classes here:
+
+:class:`HttpProtocol`
+    - the request line and headers may take at most ``max_header_bytes``
+      (``FACETRACK_MAX_HEADER_BYTES``, 64 KiB): more is answered ``431`` and the connection
+      is closed, after reading at most one socket read past the limit;
+    - they must arrive within ``header_timeout_s`` (``FACETRACK_HEADER_TIMEOUT_S``, 10 s)
+      of the connection opening or of the previous response's end, else ``408`` and close:
+      an idle connection without a request and a slowloris connection both end there.
+      (Between requests uvicorn's own keep-alive timeout, 5 s, still applies.)
+:class:`WebSocketProtocol`
+    - when the app ends a session but its close frame could not be written (the client
+      stopped reading: close 4009), the transport is aborted at once (the kernel drops the
+      queued data and sends a reset);
+    - when the close frame was sent, the connection is closed when the client answers it or
+      after ``close_timeout`` (uvicorn's 10 s); if unsent data remains then, it is aborted.
+    - a keepalive ping left unanswered for ``ws_ping_timeout`` (20 s) aborts as well.
+
+The limits are read from the environment (``FACETRACK_*``, :func:`settings_from_env`) once
+per process, at the first connection: these classes are built by uvicorn, not by the app.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import logging
+from typing import Any
+
+from uvicorn.protocols.http.httptools_impl import STATUS_LINE, HttpToolsProtocol
+from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
+
+from .settings import WebSettings, settings_from_env
+
+__all__ = ["HttpProtocol", "WebSocketProtocol", "edge_settings"]
+
+log = logging.getLogger("facetrack.edges")
+
+
+@functools.cache
+def edge_settings() -> WebSettings:
+    """The settings the edge protocols use (the environment, read once per process)."""
+    return settings_from_env()
+
+
+class HttpProtocol(HttpToolsProtocol):
+    """uvicorn's httptools protocol with a header size limit and a header timeout."""
+
+    def __init__(self, config: Any, server_state: Any, app_state: dict[str, Any],
+                 _loop: asyncio.AbstractEventLoop | None = None) -> None:  # fmt: skip
+        super().__init__(config, server_state, app_state, _loop)
+        s = edge_settings()
+        self.max_header_bytes = s.max_header_bytes
+        self.header_timeout_s = s.header_timeout_s
+        self._awaiting_headers = False
+        self._header_bytes = 0
+        self._header_timer: asyncio.TimerHandle | None = None
+
+    # -- the header budget ------------------------------------------------------------------
+
+    def _arm(self) -> None:
+        """A request's headers are due: count their bytes and start their clock."""
+        self._disarm()
+        self._awaiting_headers = True
+        self._header_bytes = 0
+        self._header_timer = self.loop.call_later(self.header_timeout_s, self._header_timeout)
+
+    def _disarm(self) -> None:
+        self._awaiting_headers = False
+        if self._header_timer is not None:
+            self._header_timer.cancel()
+            self._header_timer = None
+
+    def _header_timeout(self) -> None:
+        self._header_timer = None
+        if self._awaiting_headers and not self.transport.is_closing():
+            self._reject(408, f"request headers not received within {self.header_timeout_s:g} s")
+
+    def _reject(self, status: int, message: str) -> None:
+        """Answer ``status`` with a one-line body and close the connection."""
+        self._disarm()
+        body = (message + "\n").encode("latin-1", "replace")
+        head = [STATUS_LINE[status]]
+        for name, value in self.server_state.default_headers:
+            head += [name, b": ", value, b"\r\n"]
+        head += [
+            b"content-type: text/plain; charset=utf-8\r\n",
+            b"content-length: " + str(len(body)).encode() + b"\r\n",
+            b"connection: close\r\n\r\n",
+            body,
+        ]
+        self.transport.write(b"".join(head))
+        self.transport.close()
+        # a client that does not read the answer must not keep the connection
+        self.loop.call_later(1.0, self.transport.abort)
+
+    # -- uvicorn hooks ----------------------------------------------------------------------
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:  # type: ignore[override]
+        """A new connection: its first request's headers are due."""
+        super().connection_made(transport)  # type: ignore[arg-type]
+        self._arm()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        """Stop the timers; uvicorn's bookkeeping."""
+        self._disarm()
+        super().connection_lost(exc)
+
+    def data_received(self, data: bytes) -> None:
+        """Count header bytes while a request's headers are due; 431 past the limit."""
+        if self.transport.is_closing():
+            return
+        if self._awaiting_headers:
+            self._header_bytes += len(data)
+        super().data_received(data)
+        if (self._awaiting_headers and self._header_bytes > self.max_header_bytes
+                and not self.transport.is_closing()):  # fmt: skip
+            self._reject(431, f"request headers over {self.max_header_bytes} bytes")
+
+    def on_headers_complete(self) -> None:
+        """The headers are in: stop their clock."""
+        self._disarm()
+        super().on_headers_complete()
+
+    def on_response_complete(self) -> None:
+        """The next request's headers are due (keep-alive)."""
+        super().on_response_complete()
+        if not self.transport.is_closing():
+            self._arm()
+
+
+class WebSocketProtocol(WebSocketsSansIOProtocol):
+    """uvicorn's websockets (sans-I/O) protocol that never lingers on a client not reading."""
+
+    def __init__(self, config: Any, server_state: Any, app_state: dict[str, Any],
+                 _loop: asyncio.AbstractEventLoop | None = None) -> None:  # fmt: skip
+        super().__init__(config, server_state, app_state, _loop)
+        self._lost = False
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        """Stop the timers; uvicorn's bookkeeping."""
+        self._lost = True
+        super().connection_lost(exc)
+
+    def _abort(self, why: str) -> None:
+        if not self._lost:
+            log.info("aborting WebSocket connection %s: %s", self.client, why)
+            self.transport.abort()
+
+    def _close_or_abort(self) -> None:
+        """The close handshake's time is up: close, or abort when data is still unsent."""
+        self.close_timer = None
+        if self._lost:
+            return
+        if self.transport.get_write_buffer_size() > 0:
+            self._abort("close handshake timed out with unsent data")
+        else:
+            self.transport.close()
+
+    async def send(self, message: Any) -> None:
+        """Uvicorn's send; after a close frame, close or abort when the handshake times out."""
+        await super().send(message)
+        if message.get("type") == "websocket.close" and self.close_timer is not None:
+            self.close_timer.cancel()
+            self.close_timer = self.loop.call_later(self.close_timeout, self._close_or_abort)
+
+    async def run_asgi(self) -> None:
+        """Run the app; abort the transport if its close frame could not be written."""
+        await super().run_asgi()
+        # The app is done with the connection. If its close frame never got out (the client
+        # stopped reading, so the app's close could not be written), nothing queued will
+        # ever be read: drop it now rather than wait for a buffer that never drains.
+        if self.handshake_complete and not self.close_sent and self.initial_response is None:
+            self._abort("session over, close frame not written (client not reading)")
+
+    def keepalive_timeout(self) -> None:
+        """Uvicorn's keepalive failure (1011), then abort: the client is gone."""
+        super().keepalive_timeout()
+        self._abort("keepalive ping unanswered")
