@@ -144,7 +144,9 @@ def frames_of(
         h = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
         if w * h > max_pixels:
             cap.release()
-            raise ValueError(f"video is {w}x{h}; max_pixels is {max_pixels}")
+            raise FrameError(  # the WebSocket's code for the same frames
+                ErrorCode.TOO_MANY_PIXELS, f"video is {w}x{h}; max_pixels is {max_pixels}"
+            )
 
         def video() -> Iterator[np.ndarray | FrameError]:
             try:

@@ -10,7 +10,8 @@ drain: a client that stopped reading keeps its descriptor and megabytes of kerne
 :class:`HttpProtocol`
     - the request line and headers may take at most ``max_header_bytes``
       (``FACETRACK_MAX_HEADER_BYTES``, 64 KiB): more is answered ``431`` and the connection
-      is closed, after reading at most one socket read past the limit;
+      is closed, after parsing at most one socket read past the limit (what the client
+      still sends is read and dropped, unparsed, for at most 2 s so it gets the answer);
     - they must arrive within ``header_timeout_s`` (``FACETRACK_HEADER_TIMEOUT_S``, 10 s)
       of the connection opening or of the previous response's end, else ``408`` and close:
       an idle connection without a request and a slowloris connection both end there.
@@ -43,6 +44,10 @@ __all__ = ["HttpProtocol", "WebSocketProtocol", "edge_settings"]
 
 log = logging.getLogger("facetrack.edges")
 
+#: After a 408/431 answer the connection is half-closed and the client's further data is
+#: read and dropped for at most this long; then it is aborted.
+LINGER_S = 2.0
+
 
 @functools.cache
 def edge_settings() -> WebSettings:
@@ -62,6 +67,8 @@ class HttpProtocol(HttpToolsProtocol):
         self._awaiting_headers = False
         self._header_bytes = 0
         self._header_timer: asyncio.TimerHandle | None = None
+        self._discarding = False  # refused: what the client still sends is dropped
+        self._lost = False
 
     # -- the header budget ------------------------------------------------------------------
 
@@ -97,9 +104,19 @@ class HttpProtocol(HttpToolsProtocol):
             body,
         ]
         self.transport.write(b"".join(head))
-        self.transport.close()
-        # a client that does not read the answer must not keep the connection
-        self.loop.call_later(1.0, self.transport.abort)
+        # Lingering close (as nginx does): half-close and read and drop what the client still
+        # sends, so the answer is not lost to the reset a close with unread data would send;
+        # whatever happens, the connection is gone LINGER_S later.
+        self._discarding = True
+        if self.transport.can_write_eof():
+            self.transport.write_eof()
+        else:
+            self.transport.close()
+        self.loop.call_later(LINGER_S, self._linger_over)
+
+    def _linger_over(self) -> None:
+        if not self._lost:
+            self.transport.abort()
 
     # -- uvicorn hooks ----------------------------------------------------------------------
 
@@ -110,12 +127,13 @@ class HttpProtocol(HttpToolsProtocol):
 
     def connection_lost(self, exc: Exception | None) -> None:
         """Stop the timers; uvicorn's bookkeeping."""
+        self._lost = True
         self._disarm()
         super().connection_lost(exc)
 
     def data_received(self, data: bytes) -> None:
         """Count header bytes while a request's headers are due; 431 past the limit."""
-        if self.transport.is_closing():
+        if self._discarding or self.transport.is_closing():
             return
         if self._awaiting_headers:
             self._header_bytes += len(data)

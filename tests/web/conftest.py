@@ -62,3 +62,30 @@ def app_factory(model):
         return create_app(make_settings(**kw), model=model)
 
     return make
+
+
+#: API key of the hardening server (its docs and metrics are protected too).
+LIVE_KEY = "harden-key"
+#: Its limits (short timeouts so each documented case is quick to reach).
+LIVE_ENV = {
+    "FACETRACK_API_KEYS": LIVE_KEY,
+    "FACETRACK_PROTECT_DOCS_METRICS": "1",
+    "FACETRACK_HEADER_TIMEOUT_S": "1.5",
+    "FACETRACK_BODY_TIMEOUT_S": "1.5",
+    "FACETRACK_IDLE_TIMEOUT_S": "4",
+    "FACETRACK_SEND_TIMEOUT_S": "1",
+    "FACETRACK_MAX_MESSAGE_BYTES": str(4 * 1024 * 1024),
+    "FACETRACK_MAX_SESSIONS": "12",
+    "FACETRACK_MAX_FPS": "100",
+    "FACETRACK_COMPUTE_PROCESSES": "2",
+}
+
+
+@pytest.fixture(scope="session")
+def live_server(tmp_path_factory):
+    """``facetrack serve`` as deployed (1 worker, 2 compute processes) with :data:`LIVE_ENV`."""
+    from tests.client.conftest import start_server, stop_server
+
+    s = start_server(tmp_path_factory.mktemp("live"), **LIVE_ENV)
+    yield s
+    stop_server(s)
