@@ -342,6 +342,7 @@ class _Connection:
         # a client that is not reading (4009) cannot take the close frame either: do not wait
         # for it (the connection's protocol then aborts the transport)
         wait = 0.1 if code == CloseCode.NOT_READING else 1.0
+        self.metrics.sessions_closed.labels(code=str(int(code))).inc()
         with contextlib.suppress(Exception):
             async with asyncio.timeout(wait):
                 await self.ws.close(code=code, reason=reason.encode()[:120].decode(errors="ignore"))

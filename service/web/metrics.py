@@ -46,6 +46,12 @@ class Metrics:
         self.sessions_refused = Counter(
             "facetrack_sessions_refused", "Sessions closed at the hello.", ["reason"], registry=r
         )
+        self.sessions_closed = Counter(
+            "facetrack_sessions_closed",
+            "WebSocket sessions the server closed, by close code (4009: client not reading).",
+            ["code"],
+            registry=r,
+        )
         self.compute_lost = Counter(
             "facetrack_sessions_compute_lost",
             "Sessions ended because their compute process died.",

@@ -26,6 +26,19 @@ def hello(**kw) -> str:
     return json.dumps(d)
 
 
+def face_jpeg() -> bytes:
+    """The first frame of the test clip as a JPEG (a face: replies carry the mesh)."""
+    import cv2
+
+    from .conftest import clip_path
+
+    cap = cv2.VideoCapture(str(clip_path()))
+    ok, img = cap.read()
+    cap.release()
+    assert ok
+    return cv2.imencode(".jpg", img)[1].tobytes()
+
+
 def metric(server, name: str) -> float:
     text = httpx.get(server.http_url + "/metrics", headers={"X-API-Key": LIVE_KEY}, timeout=5).text
     total = 0.0

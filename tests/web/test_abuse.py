@@ -23,7 +23,7 @@ from service.web.protocol import pack_frame
 
 from .conftest import LIVE_ENV, LIVE_KEY
 from .crafted import noise_image, png_bomb, repeated_scan_jpeg
-from .live import Canary, hello, metric, raw_http, read_until_closed, server_connections
+from .live import Canary, face_jpeg, hello, metric, raw_http, read_until_closed, server_connections
 
 pytestmark = pytest.mark.slow
 
@@ -83,8 +83,8 @@ def _payload(name: str) -> bytes:
     if name == "4k_no_face":
         img = noise_image(3840, 2160)
         return cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])[1].tobytes()
-    if name == "small_noise":
-        return cv2.imencode(".jpg", noise_image(320, 240))[1].tobytes()
+    if name == "face":
+        return face_jpeg()
     raise KeyError(name)
 
 
@@ -187,7 +187,7 @@ def abuse_not_reading(server):
     local_port = sock.getsockname()[1]
     ws = connect(server.ws_url, sock=sock, max_size=None, max_queue=1, open_timeout=20).__enter__()
     ws.send(hello(outputs={"points": True, "fba": True}))
-    frame = _payload("small_noise")
+    frame = _payload("face")  # replies with the mesh points fill the socket quickly
     freed = None
     t_end = time.monotonic() + 40
     k = 0
