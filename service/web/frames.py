@@ -315,7 +315,10 @@ def _check_png_data(data: bytes | memoryview, header: _Header) -> None:
             chunk: bytes | memoryview = view[i + 8 : i + 8 + length]
             while chunk:
                 # at most 1 MiB at a time, never more than one byte past the budget
-                out = inflater.decompress(chunk, min(1 << 20, expected - produced + 1))
+                try:
+                    out = inflater.decompress(chunk, min(1 << 20, expected - produced + 1))
+                except zlib.error as exc:
+                    raise FrameError(ErrorCode.UNDECODABLE, f"PNG data is corrupt: {exc}") from None
                 produced += len(out)
                 if produced > expected:
                     raise _too_complex(
