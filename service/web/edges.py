@@ -17,6 +17,10 @@ drain: a client that stopped reading keeps its descriptor and megabytes of kerne
       an idle connection without a request and a slowloris connection both end there.
       (Between requests uvicorn's own keep-alive timeout, 5 s, still applies.)
 :class:`WebSocketProtocol`
+    - the connection's kernel send buffer is capped at ``ws_send_buffer_bytes``
+      (``FACETRACK_WS_SEND_BUFFER_BYTES``, 256 KiB; Linux doubles it): replies are a few kB
+      per frame, and a client that stops reading holds at most that much kernel memory
+      before its send timeout (4009) starts;
     - when the app ends a session but its close frame could not be written (the client
       stopped reading: close 4009), the transport is aborted at once (the kernel drops the
       queued data and sends a reset);
@@ -31,8 +35,10 @@ per process, at the first connection: these classes are built by uvicorn, not by
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import functools
 import logging
+import socket
 from typing import Any
 
 from uvicorn.protocols.http.httptools_impl import STATUS_LINE, HttpToolsProtocol
@@ -161,6 +167,19 @@ class WebSocketProtocol(WebSocketsSansIOProtocol):
                  _loop: asyncio.AbstractEventLoop | None = None) -> None:  # fmt: skip
         super().__init__(config, server_state, app_state, _loop)
         self._lost = False
+        self.send_buffer_bytes = edge_settings().ws_send_buffer_bytes
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        """Cap the connection's kernel send buffer.
+
+        A client that stops reading then holds at most this much of the server's memory,
+        and its send timeout starts that soon.
+        """
+        super().connection_made(transport)
+        sock = transport.get_extra_info("socket")
+        if sock is not None and self.send_buffer_bytes:
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.send_buffer_bytes)
 
     def connection_lost(self, exc: Exception | None) -> None:
         """Stop the timers; uvicorn's bookkeeping."""

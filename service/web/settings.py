@@ -85,6 +85,9 @@ class WebSettings:
         ``api_keys`` is set): ``X-API-Key``, ``Authorization: Bearer`` or HTTP Basic with the
         key as password (what a browser prompts for). ``/healthz`` and ``/readyz`` are
         always open.
+    ws_send_buffer_bytes : int
+        Kernel send buffer of each WebSocket connection (``SO_SNDBUF``; 0: the kernel's
+        autotuning, up to 4 MiB): what a client that stops reading can hold.
     max_watchers : int
         Room watchers (``/v1/rooms/{room}``) per worker process; more get close 1013.
     max_watcher_queue : int
@@ -124,6 +127,7 @@ class WebSettings:
     body_timeout_s: float = 30.0
     max_jpeg_scans: int = 16
     protect_docs_metrics: bool = False
+    ws_send_buffer_bytes: int = 256 * 1024
     max_watchers: int = 256
     max_watcher_queue: int = 50
     allowed_origins: frozenset[str] = field(default_factory=frozenset)
@@ -148,6 +152,8 @@ class WebSettings:
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"FACETRACK_{name.upper()} must be at least 1")
+        if self.ws_send_buffer_bytes < 0:
+            raise ValueError("FACETRACK_WS_SEND_BUFFER_BYTES must be 0 (autotuning) or more")
         if self.compute_processes < 0:
             raise ValueError("FACETRACK_COMPUTE_PROCESSES must be 0 (one per CPU) or more")
         for name in ("idle_timeout_s", "send_timeout_s", "header_timeout_s", "body_timeout_s"):
