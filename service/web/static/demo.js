@@ -63,6 +63,7 @@ function drawFar(fbaFrame, timestampMs) {
   farFace.draw(faps);
   state.far.nDrawn += 1;
   state.far.lastFaps = Object.fromEntries(faps);
+  state.far.mouth = mouthBox(farFace.lastPoints);
   $("farFrames").textContent = String(state.far.nDrawn);
   if (timestampMs !== undefined && timestampMs !== null) {
     requestAnimationFrame(() => {
@@ -72,6 +73,13 @@ function drawFar(fbaFrame, timestampMs) {
       $("farLat").textContent = `${ms} ms`;
     });
   }
+}
+
+// the outer lip contour's box on the far-end canvas (feature points 8.1-8.4), for checks
+function mouthBox(xy) {
+  const fp = player.featurePoints;
+  const at = (name, a) => xy[2 * fp[name][0] + a];
+  return [at("8.4", 0), at("8.1", 1), at("8.3", 0), at("8.2", 1)];
 }
 
 async function textureFrom(source, points) {
@@ -90,7 +98,24 @@ let camera = null;
 let session = null;
 let watcher = null;
 let capturing = false;
-let haveSnapshot = false;
+let snapshot = { score: Infinity, nTracking: 0 };
+const SNAPSHOT_FRAMES = 50; // the texture is the most neutral, frontal face of these
+
+// the own stream's texture: among the first tracked frames, the one closest to a neutral,
+// frontal face (a snapshot taken mid-grimace would carry the grimace into every frame)
+function pickSnapshot(reply) {
+  snapshot.nTracking += 1;
+  if (snapshot.nTracking > SNAPSHOT_FRAMES) return;
+  const p = reply.pose || {};
+  const aus = Object.values(reply.action_units || {});
+  const score = aus.reduce((a, v) => a + Math.abs(v), 0) +
+    2 * (Math.abs(p.rx || 0) + Math.abs(p.ry || 0) + Math.abs(p.rz || 0));
+  if (score >= snapshot.score - 0.02) return;
+  const slot = ring.find((s) => s.seq === reply.seq && !s.busy);
+  if (!slot) return;
+  snapshot.score = score;
+  textureFrom(slot.canvas, reply.points).catch((err) => log(`texture: ${err}`));
+}
 
 function captureCanvas(w, h) {
   let slot = ring.find((s) => !s.busy && s.canvas.width === w && s.canvas.height === h);
@@ -230,6 +255,7 @@ function startSession() {
     const { reply, fbaFrame, sentAt } = e.detail;
     state.nReplies += 1;
     state.status = reply.status;
+    state.lastReplyFaps = reply.faps || null;
     if (sentAt) {
       state.ownLatencies.push(nowMs() - sentAt);
       if (state.ownLatencies.length > MAX_LATENCIES) state.ownLatencies.shift();
@@ -240,13 +266,7 @@ function startSession() {
     $("fbaBytes").textContent = `${session._decoder.bytes.length} B`;
     if (!watcher) {
       drawFar(fbaFrame, reply.timestamp_ms);
-      if (!haveSnapshot && reply.status === "tracking" && reply.points) {
-        const slot = ring.find((s) => s.seq === reply.seq && !s.busy);
-        if (slot) {
-          haveSnapshot = true;
-          textureFrom(slot.canvas, reply.points).catch((err) => log(`texture: ${err}`));
-        }
-      }
+      if (reply.status === "tracking" && reply.points) pickSnapshot(reply);
     }
   });
   return session.connect();

@@ -1,0 +1,172 @@
+"""The served page in Chromium with a fake webcam (a real clip) against a real ``facetrack serve``.
+
+What a new user sees at ``/``: the camera with the tracked mesh, the tracker state, and the far
+end (the face animated from the FBA stream alone, decoded in the page). Screenshots are saved
+to ``out/browser/`` for people to look at; the tests check their pixels.
+"""
+
+from __future__ import annotations
+
+import base64
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from tests.browser.conftest import Serve, wait_for
+
+pytestmark = pytest.mark.slow
+
+SHOTS = Path(__file__).resolve().parents[2] / "out" / "browser"
+BG = np.array([24, 24, 24])  # the far-end canvas background (#181818)
+
+
+def shot(page, selector: str, name: str) -> np.ndarray:
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    png = page.locator(selector).screenshot(path=str(SHOTS / f"{name}.png"))
+    return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+
+
+def face_fraction(img: np.ndarray) -> float:
+    """Share of the far-end canvas that is not background."""
+    return float((np.abs(img.astype(int) - BG).sum(axis=2) > 40).mean())
+
+
+def far_end_shots(page, name: str, n: int = 6, gap_s: float = 0.6) -> list[np.ndarray]:
+    out = []
+    for k in range(n):
+        out.append(shot(page, "#far", f"{name}_{k}"))
+        time.sleep(gap_s)
+    return out
+
+
+def check_animated_face(imgs: list[np.ndarray]) -> None:
+    for img in imgs:
+        frac = face_fraction(img)
+        assert 0.12 < frac < 0.8, f"far end shows no face ({frac:.2f} of the canvas)"
+        h, w = img.shape[:2]
+        centre = img[h // 3 : 2 * h // 3, w // 3 : 2 * w // 3].reshape(-1, 3).astype(int)
+        b, g, r = centre.mean(axis=0)
+        assert r > b + 10 and r > 60, f"the face centre is not skin coloured (BGR {b:.0f},{g:.0f},{r:.0f})"
+    # the face moves: successive screenshots differ (head and mouth), not only by noise
+    diffs = [float(np.abs(a.astype(int) - b.astype(int)).mean()) for a, b in zip(imgs, imgs[1:])]
+    assert max(diffs) > 0.5, f"the far end does not move: mean abs differences {diffs}"
+
+
+def check_mouth_opens(page, duration_s: float = 18.0) -> None:
+    """Over one loop of the clip the far end's mouth opens: dark pixels between the lips."""
+    samples = []
+    deadline = time.monotonic() + duration_s
+    while time.monotonic() < deadline:
+        jaw, box = page.evaluate("[facetrack.far.lastFaps['3'] || 0, facetrack.far.mouth]")
+        img = shot(page, "#far", "far_mouth_sample")
+        x0, y0, x1, y1 = (int(round(v)) for v in box)
+        mouth = img[max(0, y0) : max(0, y1) + 1, max(0, x0) : max(0, x1) + 1]
+        lum = mouth.astype(int).mean(axis=2)
+        samples.append((jaw, float((lum < 70).mean()) if lum.size else 0.0, img, y1 - y0))
+        time.sleep(0.15)
+    samples.sort(key=lambda t: t[0])
+    closed, opened = samples[0], samples[-1]
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(SHOTS / "far_mouth_closed.png"), closed[2])
+    cv2.imwrite(str(SHOTS / "far_mouth_open.png"), opened[2])
+    assert opened[0] > closed[0] + 200, f"open_jaw only spans {closed[0]}..{opened[0]}"
+    assert opened[3] > closed[3] + 5, f"lips {closed[3]} px apart closed, {opened[3]} open"
+    assert opened[1] > closed[1] + 0.08, (
+        f"no dark mouth opening: {closed[1]:.2f} dark closed vs {opened[1]:.2f} open"
+    )
+
+
+def fba_from_page(page) -> tuple[bytes, int]:
+    """The FBA stream the page collected (closed validly) and its number of frame replies."""
+    got = page.evaluate(
+        "(() => { const b = facetrack.session.fbaBytes(); let s = '';"
+        " for (let i = 0; i < b.length; i += 8192) s += String.fromCharCode(...b.subarray(i, i + 8192));"
+        " return [btoa(s), facetrack.nReplies]; })()"
+    )
+    return base64.b64decode(got[0]), got[1]
+
+
+def test_page_tracks_a_face_and_plays_it_at_the_far_end(serve, new_page):
+    from service.fap.fba import decode
+
+    page = new_page(serve.url + "/?autostart=1")
+    wait_for(page, "facetrack.status === 'tracking' && facetrack.nPointsDrawn === 113", 60,
+             "the tracker to reach tracking with 113 points on screen")
+    wait_for(page, "facetrack.far.nDrawn > 50 && facetrack.far.textured", 60,
+             "the far end to draw 50 frames, textured from the snapshot")
+    # the points are on the face: inside the frame, face-sized
+    pts = np.array(page.evaluate("facetrack.lastPoints"))
+    assert pts.shape == (113, 2)
+    assert (pts[:, 0] > 0).all() and (pts[:, 0] < 640).all() and (pts[:, 1] > 0).all()
+    width = pts[:, 0].max() - pts[:, 0].min()
+    assert 60 < width < 500, width
+    stage = shot(page, "#stage", "you")
+    green = (stage[:, :, 1] > 180) & (stage[:, :, 2] < 140) & (stage[:, :, 0] < 140)
+    assert green.mean() > 0.002, "no mesh drawn over the video"
+    status = page.inner_text("#status")
+    assert status in ("tracking", "recovering")
+    shot(page, "body", "page")
+    check_animated_face(far_end_shots(page, "far_own"))
+    # the far end's FAPs (decoded in the page from the FBA bytes) follow the person
+    faps = page.evaluate("facetrack.far.lastFaps")
+    assert faps and any(abs(v) > 0 for v in faps.values())
+    check_mouth_opens(page)
+    # the stream the page collected is a valid FBA stream for our Python decoder
+    data, n_replies = fba_from_page(page)
+    frames = decode(data)
+    assert len(frames) == n_replies
+    assert sum(1 for f in frames if f.faps and any(f.faps.values())) > 30
+    page.evaluate("facetrackStop()")
+    wait_for(page, "facetrack.session.endReply !== null", 20, "the end reply")
+    data, n_replies = fba_from_page(page)
+    assert len(decode(data)) == n_replies  # complete with the server's end chunk
+
+
+def test_two_page_call_through_rooms(serve, new_page):
+    if not serve.has_rooms():
+        pytest.skip("this server has no /v1/rooms yet (the rooms work is not merged)")
+    a = new_page(serve.url + "/?autostart=1&room=callA&watch=callB")
+    b = new_page(serve.url + "/?autostart=1&room=callB&watch=callA")
+    for page, name in ((a, "A"), (b, "B")):
+        wait_for(page, "facetrack.status === 'tracking'", 60, f"page {name} tracking")
+    for page, name in ((a, "A"), (b, "B")):
+        wait_for(page, "facetrack.far.nDrawn > 40", 60, f"page {name}'s far end playing the other")
+        assert page.evaluate("facetrack.far.source") == f"room:call{'B' if name == 'A' else 'A'}"
+    shot(a, "body", "call_page_A")
+    shot(b, "body", "call_page_B")
+    check_animated_face(far_end_shots(a, "call_far_A", n=4))
+    check_animated_face(far_end_shots(b, "call_far_B", n=4))
+    # B leaves: A's far end hears the end of B's stream
+    b.evaluate("facetrackStop()")
+    wait_for(a, "(facetrack.far.state || '').includes('left')", 20, "A to see B leave")
+
+
+def test_page_resumes_after_the_server_restarts(tmp_path, new_page):
+    from service.fap.fba import decode
+
+    s = Serve(tmp_path)
+    s.start()
+    try:
+        page = new_page(s.url + "/?autostart=1&mode=lossless")
+        wait_for(page, "facetrack.status === 'tracking' && facetrack.far.nDrawn > 20", 60,
+                 "tracking before the restart")
+        before = page.evaluate("facetrack.nReplies")
+        s.stop()
+        wait_for(page, "facetrack.connected === false", 20, "the page to see the server go")
+        s.start()
+        wait_for(page, "facetrack.reconnects >= 1", 60, "the page to resume")
+        wait_for(page, f"facetrack.nReplies > {before + 40} && facetrack.status === 'tracking'",
+                 60, "tracking again after the restart")
+        drawn = page.evaluate("facetrack.far.nDrawn")
+        wait_for(page, f"facetrack.far.nDrawn > {drawn + 20}", 30, "the far end to keep playing")
+        errs = page.evaluate("facetrack.errors")
+        assert not [e for e in errs if "fba" in e.lower()], errs
+        shot(page, "body", "after_restart")
+        # the FBA stream spans both servers and stays one valid stream
+        data, n_replies = fba_from_page(page)
+        assert len(decode(data)) == n_replies
+    finally:
+        s.stop()
