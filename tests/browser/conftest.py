@@ -60,9 +60,11 @@ def write_y4m(clip: Path, out: Path, max_frames: int = 400) -> Path:
             sw, sh = round(w * k), round(h * k)
             canvas = np.full((CAM_H, CAM_W, 3), 96, np.uint8)
             y0, x0 = (CAM_H - sh) // 2, (CAM_W - sw) // 2
-            canvas[y0 : y0 + sh, x0 : x0 + sw] = cv2.resize(img, (sw, sh), interpolation=cv2.INTER_AREA)
+            small = cv2.resize(img, (sw, sh), interpolation=cv2.INTER_AREA)
+            canvas[y0 : y0 + sh, x0 : x0 + sw] = small
             img = canvas
-            fh.write(b"FRAME\n" + np.ascontiguousarray(cv2.cvtColor(img, cv2.COLOR_BGR2YUV_I420)).tobytes())
+            yuv = np.ascontiguousarray(cv2.cvtColor(img, cv2.COLOR_BGR2YUV_I420))
+            fh.write(b"FRAME\n" + yuv.tobytes())
             n += 1
     cap.release()
     if n == 0:

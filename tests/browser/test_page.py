@@ -49,10 +49,21 @@ def check_animated_face(imgs: list[np.ndarray]) -> None:
         h, w = img.shape[:2]
         centre = img[h // 3 : 2 * h // 3, w // 3 : 2 * w // 3].reshape(-1, 3).astype(int)
         b, g, r = centre.mean(axis=0)
-        assert r > b + 10 and r > 60, f"the face centre is not skin coloured (BGR {b:.0f},{g:.0f},{r:.0f})"
+        assert r > b + 10 and r > 60, f"face centre not skin coloured ({b:.0f},{g:.0f},{r:.0f})"
     # the face moves: successive screenshots differ (head and mouth), not only by noise
-    diffs = [float(np.abs(a.astype(int) - b.astype(int)).mean()) for a, b in zip(imgs, imgs[1:])]
+    pairs = zip(imgs, imgs[1:], strict=False)
+    diffs = [float(np.abs(a.astype(int) - b.astype(int)).mean()) for a, b in pairs]
     assert max(diffs) > 0.5, f"the far end does not move: mean abs differences {diffs}"
+
+
+MOUTH_JS = """(() => {
+  const [x0, y0, x1, y1] = facetrack.far.mouth.map(Math.round);
+  const img = document.getElementById("far").getContext("2d")
+    .getImageData(x0, y0, Math.max(1, x1 - x0 + 1), Math.max(1, y1 - y0 + 1)).data;
+  let dark = 0;
+  for (let i = 0; i < img.length; i += 4) if ((img[i] + img[i + 1] + img[i + 2]) / 3 < 70) dark++;
+  return [facetrack.far.lastFaps["3"] || 0, dark / (img.length / 4), y1 - y0];
+})()"""
 
 
 def check_mouth_opens(page, duration_s: float = 18.0) -> None:
@@ -60,12 +71,9 @@ def check_mouth_opens(page, duration_s: float = 18.0) -> None:
     samples = []
     deadline = time.monotonic() + duration_s
     while time.monotonic() < deadline:
-        jaw, box = page.evaluate("[facetrack.far.lastFaps['3'] || 0, facetrack.far.mouth]")
-        img = shot(page, "#far", "far_mouth_sample")
-        x0, y0, x1, y1 = (int(round(v)) for v in box)
-        mouth = img[max(0, y0) : max(0, y1) + 1, max(0, x0) : max(0, x1) + 1]
-        lum = mouth.astype(int).mean(axis=2)
-        samples.append((jaw, float((lum < 70).mean()) if lum.size else 0.0, img, y1 - y0))
+        # the jaw FAP, the lips' box and the canvas pixels in it, read in one go (same frame)
+        jaw, dark, gap = page.evaluate(MOUTH_JS)
+        samples.append((jaw, dark, shot(page, "#far", "far_mouth_sample"), gap))
         time.sleep(0.15)
     samples.sort(key=lambda t: t[0])
     closed, opened = samples[0], samples[-1]
@@ -80,12 +88,15 @@ def check_mouth_opens(page, duration_s: float = 18.0) -> None:
 
 
 def fba_from_page(page) -> tuple[bytes, int]:
-    """The FBA stream the page collected (closed validly) and its number of frame replies."""
+    """The FBA stream the page collected (closed validly) and the planes the page decoded."""
     got = page.evaluate(
         "(() => { const b = facetrack.session.fbaBytes(); let s = '';"
-        " for (let i = 0; i < b.length; i += 8192) s += String.fromCharCode(...b.subarray(i, i + 8192));"
-        " return [btoa(s), facetrack.nReplies]; })()"
+        " for (let i = 0; i < b.length; i += 8192)"
+        "   s += String.fromCharCode(...b.subarray(i, i + 8192));"
+        " return [btoa(s), facetrack.session.stats.nPlanes,"
+        "         facetrack.lastReplyTs - facetrack.firstReplyTs]; })()"
     )
+    fba_from_page.span_ms = got[2]
     return base64.b64decode(got[0]), got[1]
 
 
@@ -115,14 +126,17 @@ def test_page_tracks_a_face_and_plays_it_at_the_far_end(serve, new_page):
     assert faps and any(abs(v) > 0 for v in faps.values())
     check_mouth_opens(page)
     # the stream the page collected is a valid FBA stream for our Python decoder
-    data, n_replies = fba_from_page(page)
+    data, n_planes = fba_from_page(page)
     frames = decode(data)
-    assert len(frames) == n_replies
+    assert len(frames) == n_planes
+    # the stream clock: the last frame plays at its capture time (within a frame period)
+    span = fba_from_page.span_ms
+    assert abs(frames[-1].pts_ms - span) <= 40, (frames[-1].pts_ms, span)
     assert sum(1 for f in frames if f.faps and any(f.faps.values())) > 30
     page.evaluate("facetrackStop()")
     wait_for(page, "facetrack.session.endReply !== null", 20, "the end reply")
-    data, n_replies = fba_from_page(page)
-    assert len(decode(data)) == n_replies  # complete with the server's end chunk
+    data, n_planes = fba_from_page(page)
+    assert len(decode(data)) == n_planes  # complete with the server's end chunk
 
 
 def test_two_page_call_through_rooms(serve, new_page):
@@ -141,7 +155,7 @@ def test_two_page_call_through_rooms(serve, new_page):
     check_animated_face(far_end_shots(b, "call_far_B", n=4))
     # B leaves: A's far end hears the end of B's stream
     b.evaluate("facetrackStop()")
-    wait_for(a, "(facetrack.far.state || '').includes('left')", 20, "A to see B leave")
+    wait_for(a, "facetrack.far.nEnded >= 1", 20, "A to see B leave")
 
 
 def test_page_resumes_after_the_server_restarts(tmp_path, new_page):
@@ -166,7 +180,7 @@ def test_page_resumes_after_the_server_restarts(tmp_path, new_page):
         assert not [e for e in errs if "fba" in e.lower()], errs
         shot(page, "body", "after_restart")
         # the FBA stream spans both servers and stays one valid stream
-        data, n_replies = fba_from_page(page)
-        assert len(decode(data)) == n_replies
+        data, n_planes = fba_from_page(page)
+        assert len(decode(data)) == n_planes
     finally:
         s.stop()

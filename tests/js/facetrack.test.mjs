@@ -77,10 +77,10 @@ test("frame header: 16 bytes little-endian, integer ms from performance.now()", 
   assert.deepEqual([...f.payload], [0xff, 0xd8]);
 });
 
-for (const withTails of [true, false]) {
-  test(`room watcher follows the contract (${withTails ? "with" : "without"} fba_tail)`, async () => {
+for (const stream of ["cap13_default", "cap13_gaps"]) {
+  test(`room watcher follows the contract (${stream})`, async () => {
     assert.ok(fixtures, "FACETRACK_JS_FIXTURES is not set (run through tests/js/test_node.py)");
-    const { chunks, lines } = loadStream("cap13_default");
+    const { chunks, lines } = loadStream(stream);
     const { FakeWS, sockets } = fakeWebSocket(async (srv) => {
       const watch = JSON.parse(await srv.recv());
       assert.deepEqual(watch, { type: "watch", protocol: 1, api_key: "k1" });
@@ -92,8 +92,7 @@ for (const withTails of [true, false]) {
       srv.send(JSON.stringify({ type: "snapshot", jpeg_base64: "", width: 640, height: 480, points: [] }));
       chunks.frames.forEach((f, k) => {
         const m = { type: "frame", seq: k, timestamp_ms: 1000 + 40 * k, status: f.status,
-          fba_bytes: f.hex.length / 2, intra: f.intra };
-        if (withTails) m.fba_tail = f.tail;
+          fba_bytes: f.hex.length / 2, intra: f.intra, fba_tail: f.tail };
         srv.send(JSON.stringify(m));
         if (f.hex) srv.send(hexBytes(f.hex));
       });
@@ -112,11 +111,12 @@ for (const withTails of [true, false]) {
     await w.connect();
     assert.equal((await closed).code, 1000);
     assert.deepEqual(seen, ["room", "publisher", "snapshot", "end"]);
-    assert.equal(frames.length, lines.length);
+    assert.equal(frames.length, chunks.frames.length);
     frames.forEach((f, k) => {
       assert.equal(f.msg.seq, k);
-      assert.equal(formatFrame(f.fbaFrame), lines[k]);
+      assert.equal(f.fbaFrame, f.fbaFrames[f.fbaFrames.length - 1]);
     });
+    assert.deepEqual(frames.flatMap((f) => f.fbaFrames.map(formatFrame)), lines);
     assert.equal(sockets.length, 1);
     assert.equal(w.decoder.atEnd(), true);
   });
@@ -184,7 +184,7 @@ test("session: hello, header, frames decoded as they come, resume after 1012, lo
   const s = new FacetrackSession("ws://x/v1/track", { frame: { encoding: "jpeg" }, mode: "lossless",
     room: "alice", WebSocket: FakeWS, reconnectDelayMs: 1 });
   const decoded = [];
-  s.addEventListener("frame", (e) => decoded.push(formatFrame(e.detail.fbaFrame)));
+  s.addEventListener("frame", (e) => decoded.push(...e.detail.fbaFrames.map(formatFrame)));
   const reconnected = until(s, "reconnected");
   await s.connect();
   assert.deepEqual(hellos[0], { type: "hello", protocol: 1, frame: { encoding: "jpeg" }, mode: "lossless", room: "alice" });
@@ -204,6 +204,24 @@ test("session: hello, header, frames decoded as they come, resume after 1012, lo
   // closed with the end code it decodes as the first N1 frames
   const valid = decode(new Uint8Array([...s.fbaBytes(), 0, 0, 1, 0xb1]));
   assert.deepEqual(valid.map(formatFrame), lines.slice(0, N1));
+});
+
+test("room watcher: a frame without fba_tail is an error event, not a guess", async () => {
+  const { chunks } = loadStream("cap13_default");
+  const { FakeWS } = fakeWebSocket(async (srv) => {
+    await srv.recv();
+    const header = hexBytes(chunks.header);
+    srv.send(JSON.stringify({ type: "publisher", room: "r", session_id: "s", fps: 25, fapu: {}, fba_header_bytes: header.length }));
+    srv.send(header);
+    const f = chunks.frames[0];
+    srv.send(JSON.stringify({ type: "frame", seq: 0, timestamp_ms: 1, status: "tracking", fba_bytes: f.hex.length / 2, intra: true }));
+    srv.send(hexBytes(f.hex));
+    srv.close(1000);
+  });
+  const w = new RoomWatcher("ws://x/v1/rooms/r", { WebSocket: FakeWS });
+  const err = until(w, "error");
+  await w.connect();
+  assert.match((await err).message, /fba_tail/);
 });
 
 test("session: a refused hello rejects connect() with the close code and reason", async () => {

@@ -54,43 +54,23 @@ for (const name of realStreams) {
     assert.equal(formatFrames(decode(data)), expected);
   });
 
-  test(`real stream ${name}: frame by frame with each reply's tail`, () => {
-    const { chunks, expected } = load();
-    const lines = expected.trimEnd().split("\n");
-    const dec = new FbaStreamDecoder();
-    dec.push(hexBytes(chunks.header));
-    chunks.frames.forEach((f, k) => {
-      if (f.hex) dec.push(hexBytes(f.hex));
-      const frame = dec.next({ tail: f.tail });
-      assert.equal(formatFrame(frame), lines[k], `frame ${k}`);
-      assert.equal(frame.is_intra, f.intra);
-    });
-    dec.push(hexBytes(chunks.end));
-    assert.ok(dec.atEnd());
-  });
-
-  test(`real stream ${name}: frame by frame without tails (a frame once a later byte came)`, () => {
+  test(`real stream ${name}: chunk by chunk with each reply's tail (all planes of a chunk)`, () => {
     const { chunks, expected } = load();
     const lines = expected.trimEnd().split("\n");
     const dec = new FbaStreamDecoder();
     dec.push(hexBytes(chunks.header));
     const got = [];
-    let pending = 0;
-    for (const f of chunks.frames) {
-      pending += 1;
-      if (f.hex) {
-        dec.push(hexBytes(f.hex));
-        // every frame before the latest one now ends inside the bytes received
-        while (pending > 1) {
-          got.push(formatFrame(dec.next()));
-          pending -= 1;
-        }
-      }
-    }
+    chunks.frames.forEach((f, k) => {
+      if (f.hex) dec.push(hexBytes(f.hex));
+      const planes = dec.nextAll({ tail: f.tail });
+      assert.ok(planes.length >= 1 && planes.length <= 2, `chunk ${k}: ${planes.length} planes`);
+      assert.equal(planes[planes.length - 1].is_intra, f.intra, `chunk ${k}`);
+      got.push(...planes.map(formatFrame));
+    });
     dec.push(hexBytes(chunks.end));
-    while (pending-- > 0) got.push(formatFrame(dec.next()));
     assert.ok(dec.atEnd());
     assert.deepEqual(got, lines);
+    if (name.includes("gaps")) assert.ok(got.length > chunks.frames.length);
   });
 
   test(`real stream ${name}: a frame asked for too early is refused, not guessed`, () => {

@@ -18,7 +18,7 @@ const MAX_LATENCIES = 5000;
 
 const state = (window.facetrack = {
   status: null, nReplies: 0, nPointsDrawn: 0, lastPoints: null, errors: [], reconnects: 0,
-  far: { source: null, nDrawn: 0, state: null, textured: false, lastFaps: null },
+  far: { source: null, nDrawn: 0, state: null, textured: false, lastFaps: null, nEnded: 0 },
   latencies: [], // camera frame -> far-end frame painted, ms
   ownLatencies: [], // frame sent -> reply, ms
   session: null, watcher: null, model: null, connected: false, closed: null,
@@ -98,6 +98,7 @@ let camera = null;
 let session = null;
 let watcher = null;
 let capturing = false;
+let stopping = false;
 let snapshot = { score: Infinity, nTracking: 0 };
 const SNAPSHOT_FRAMES = 50; // the texture is the most neutral, frontal face of these
 
@@ -256,6 +257,8 @@ function startSession() {
     state.nReplies += 1;
     state.status = reply.status;
     state.lastReplyFaps = reply.faps || null;
+    if (state.firstReplyTs === undefined) state.firstReplyTs = reply.timestamp_ms;
+    state.lastReplyTs = reply.timestamp_ms;
     if (sentAt) {
       state.ownLatencies.push(nowMs() - sentAt);
       if (state.ownLatencies.length > MAX_LATENCIES) state.ownLatencies.shift();
@@ -264,7 +267,7 @@ function startSession() {
     showParams(reply);
     drawOverlay(reply.status === "detecting" || reply.status === "lost" ? null : reply.points);
     $("fbaBytes").textContent = `${session._decoder.bytes.length} B`;
-    if (!watcher) {
+    if (state.far.source === "own") {
       drawFar(fbaFrame, reply.timestamp_ms);
       if (reply.status === "tracking" && reply.points) pickSnapshot(reply);
     }
@@ -275,9 +278,10 @@ function startSession() {
 function startWatcher(room) {
   $("farTitle").textContent = `room ${room}`;
   state.far.source = `room:${room}`;
-  watcher = new RoomWatcher(`${wsBase}/v1/rooms/${encodeURIComponent(room)}`, {
+  const w = new RoomWatcher(`${wsBase}/v1/rooms/${encodeURIComponent(room)}`, {
     apiKey: $("key").value || null,
   });
+  watcher = w;
   state.watcher = watcher;
   const show = (s) => {
     state.far.state = s;
@@ -296,15 +300,26 @@ function startWatcher(room) {
     await textureFrom(new Blob([bytes], { type: "image/jpeg" }), s.points).catch((err) => log(`snapshot: ${err}`));
   });
   watcher.addEventListener("frame", (e) => drawFar(e.detail.fbaFrame, e.detail.msg.timestamp_ms));
-  watcher.addEventListener("end", () => show("the publisher left"));
+  watcher.addEventListener("end", () => {
+    state.far.nEnded += 1;
+    show("the publisher left");
+  });
   watcher.addEventListener("reconnecting", (e) => show(`reconnecting (${e.detail.attempt})…`));
   watcher.addEventListener("error", (e) => log(`room: ${e.detail.message}`));
-  watcher.addEventListener("close", (e) => show(`closed ${e.detail.code ?? ""} ${e.detail.reason || ""}`));
-  return watcher.connect();
+  watcher.addEventListener("close", (e) => {
+    show(`closed ${e.detail.code ?? ""} ${e.detail.reason || ""}`);
+    // a call goes on: watch the room again for the next publisher
+    if (watcher === w && !stopping) {
+      watcher = null;
+      setTimeout(() => startWatcher(room).catch((err) => log(`room: ${err.reason || err}`)), 1000);
+    }
+  });
+  return w.connect();
 }
 
 async function start() {
   $("start").disabled = true;
+  stopping = false;
   try {
     if (!player) await loadModel();
     const watch = $("watch").value.trim();
@@ -326,6 +341,7 @@ async function start() {
 
 async function stop() {
   capturing = false;
+  stopping = true;
   $("stop").disabled = true;
   if (session && !session.closed) {
     try {

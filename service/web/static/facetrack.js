@@ -11,10 +11,10 @@
 // Protocol: docs/protocol.md (hello, 16-byte little-endian frame header, live/lossless,
 // "Resuming a dropped session") and its "Rooms" section (the watcher). Events, all
 // CustomEvents with `detail`:
-//   FacetrackSession: ready, frame {reply, chunk, fbaFrame}, error {code, message, seq},
+//   FacetrackSession: ready, frame {reply, chunk, fbaFrame, fbaFrames}, error {code, message, seq},
 //     calibration, reconnecting {code, reason, attempt}, reconnected {ready}, end {reply},
 //     close {code, reason} (final: no more reconnects)
-//   RoomWatcher: room {state}, publisher, snapshot, frame {msg, chunk, fbaFrame}, end,
+//   RoomWatcher: room {state}, publisher, snapshot, frame {msg, chunk, fbaFrame, fbaFrames}, end,
 //     error {message}, reconnecting, close {code, reason}
 
 import { FbaStreamDecoder, hexBytes } from "./fba.js";
@@ -175,7 +175,7 @@ export class FacetrackSession extends EventTarget {
     this.seq = 0;
     this.lastTs = -Infinity;
     this.unacked = new Map(); // seq -> {data, sentAt}
-    this.stats = { nSent: 0, nReplies: 0, nErrors: 0, nDropped: 0, nReconnects: 0, status: null };
+    this.stats = { nSent: 0, nReplies: 0, nPlanes: 0, nErrors: 0, nDropped: 0, nReconnects: 0, status: null };
     this.endReply = null;
     this.closed = null;
     this._chunks = [];
@@ -372,11 +372,11 @@ export class FacetrackSession extends EventTarget {
           this._chunks.push(chunk);
           this._decoder.push(chunk);
         }
-        let fbaFrame = null;
+        let fbaFrames = [];
         if (obj.fba_tail && this._decoder.bytes.length) {
           this._tail = hexBytes(obj.fba_tail);
           try {
-            fbaFrame = this._decoder.next({ tail: this._tail });
+            fbaFrames = this._decoder.nextAll({ tail: this._tail });
           } catch (exc) {
             this.dispatchEvent(event("error", { code: "fba_decode", message: String(exc.message || exc) }));
           }
@@ -387,7 +387,9 @@ export class FacetrackSession extends EventTarget {
         this.stats.nReplies += 1;
         this.stats.nDropped = obj.n_dropped;
         this.stats.status = obj.status;
-        this.dispatchEvent(event("frame", { reply: obj, chunk, fbaFrame, sentAt: sent ? sent.sentAt : null }));
+        const fbaFrame = fbaFrames.length ? fbaFrames[fbaFrames.length - 1] : null;
+        this.stats.nPlanes += fbaFrames.length;
+        this.dispatchEvent(event("frame", { reply: obj, chunk, fbaFrame, fbaFrames, sentAt: sent ? sent.sentAt : null }));
         break;
       }
       case "error":
@@ -448,7 +450,6 @@ export class RoomWatcher extends EventTarget {
     this.nFrames = 0;
     this.closed = null;
     this._stop = false;
-    this._pending = []; // frame messages whose FBA frame cannot be decoded yet (no tail)
   }
 
   /** Connect and watch until the room's stream ends (or close()). Resolves when connected. */
@@ -514,26 +515,19 @@ export class RoomWatcher extends EventTarget {
     this.dispatchEvent(event("close", closed));
   }
 
-  _decodePending(final) {
-    // without tails: every frame but the latest ends inside the bytes received
-    while (this._pending.length > (final ? 0 : 1)) {
-      const { msg, chunk } = this._pending.shift();
-      this._emitFrame(msg, chunk, this._safeNext({}));
-    }
-  }
-
-  _safeNext(opts) {
+  _safeNextAll(tail) {
     try {
-      return this.decoder.next(opts);
+      return this.decoder.nextAll({ tail });
     } catch (exc) {
       this.dispatchEvent(event("error", { message: `FBA: ${exc.message || exc}` }));
-      return null;
+      return [];
     }
   }
 
-  _emitFrame(msg, chunk, fbaFrame) {
+  _emitFrame(msg, chunk, fbaFrames) {
     this.nFrames += 1;
-    this.dispatchEvent(event("frame", { msg, chunk, fbaFrame }));
+    const fbaFrame = fbaFrames.length ? fbaFrames[fbaFrames.length - 1] : null;
+    this.dispatchEvent(event("frame", { msg, chunk, fbaFrame, fbaFrames }));
   }
 
   async _handle(msg) {
@@ -550,7 +544,6 @@ export class RoomWatcher extends EventTarget {
       case "publisher": {
         this.publisher = obj;
         this.decoder = new FbaStreamDecoder();
-        this._pending = [];
         if (obj.fba_header_bytes) this.decoder.push(await this.inbox.next());
         this.state = "live";
         this.dispatchEvent(event("publisher", obj));
@@ -567,13 +560,12 @@ export class RoomWatcher extends EventTarget {
           if (this.decoder) this.decoder.push(chunk);
         }
         if (!this.decoder) break;
-        if (obj.fba_tail !== undefined) {
-          this._decodePending(true);
-          this._emitFrame(obj, chunk, this._safeNext({ tail: obj.fba_tail }));
-        } else {
-          this._pending.push({ msg: obj, chunk });
-          if (obj.fba_bytes) this._decodePending(false);
+        if (!obj.fba_tail) {
+          this.dispatchEvent(event("error", { message: "room frame without fba_tail: cannot decode it" }));
+          break;
         }
+        const fbaFrames = this._safeNextAll(obj.fba_tail);
+        this._emitFrame(obj, chunk, fbaFrames);
         break;
       }
       case "end": {
@@ -581,7 +573,6 @@ export class RoomWatcher extends EventTarget {
           const chunk = await this.inbox.next();
           if (this.decoder) this.decoder.push(chunk);
         }
-        if (this.decoder) this._decodePending(true);
         this.state = "ended";
         this.dispatchEvent(event("end", obj));
         break;

@@ -793,6 +793,36 @@ export class FbaStreamDecoder {
     }
   }
 
+  /**
+   * Decode every plane of the frame whose chunk came last: a chunk may hold more than one
+   * plane (the stream clock codes a gap as a repeated plane with a skip count; see
+   * docs/protocol.md "The stream clock"). Needs the reply's `tail`: the planes end where only
+   * the stuffing of the tail byte is left. Returns the frames in order (the last is the
+   * chunk's own frame).
+   * @param {{tail: string|Uint8Array}} opts
+   */
+  nextAll(opts) {
+    if (!opts || !opts.tail) throw new Error("nextAll needs the chunk's tail (fba_tail)");
+    const tail = typeof opts.tail === "string" ? hexBytes(opts.tail) : asBytes(opts.tail);
+    const end = (this._len + tail.length) * 8;
+    const frames = [this.next({ tail })];
+    for (let k = 0; k < 64 && !this._onlyStuffing(end); k++) frames.push(this.next({ tail }));
+    return frames;
+  }
+
+  // Whether the bits from the decoder's position to `end` are MPEG-4 stuffing ('0' then '1's)
+  _onlyStuffing(end) {
+    const r = this._dec.reader;
+    const rem = end - r.pos;
+    if (rem <= 0) return true;
+    if (rem > 8) return false;
+    const save = r.pos;
+    let ok = r.bit() === 0;
+    for (let k = 1; ok && k < rem; k++) ok = r.bit() === 1;
+    r.pos = save;
+    return ok;
+  }
+
   /** Whether the received bytes end the stream (the end code follows the last frame). */
   atEnd() {
     if (!this._dec) return false;
