@@ -163,8 +163,10 @@ with zipfile.ZipFile(sys.argv[1]) as z:
     meta = next(n for n in z.namelist() if n.endswith(".dist-info/METADATA"))
     msg = Parser().parsestr(z.read(meta).decode())
 for req in msg.get_all("Requires-Dist") or []:
-    if "extra ==" not in req:
-        print(req)
+    # the base (client) dependencies and the service's `server` extra, without the marker
+    name, _, marker = req.partition(";")
+    if not marker.strip() or marker.replace(" ", "").replace("'", '"') == 'extra=="server"':
+        print(name.strip())
 PY
     # Download only when the dependency list changed since the last complete download.
     if cmp -s "$CONTEXT/requirements.new" "$CONTEXT/wheels/requirements.txt" \

@@ -19,6 +19,13 @@ _COMMAND_MODULES = (
 )
 
 
+#: Top-level modules of the ``server`` extra (a client-only install lacks them).
+_SERVER_MODULES = frozenset(
+    {"scipy", "numba", "fastapi", "starlette", "uvicorn", "prometheus_client", "multipart",
+     "matplotlib", "fastapi_offline", "redis"}
+)  # fmt: skip
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Build the argument parser with every subsystem's subcommands."""
     parser = argparse.ArgumentParser(prog="facetrack", description=__doc__.splitlines()[0])
@@ -42,6 +49,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except ModuleNotFoundError as exc:
+        if exc.name and exc.name.split(".")[0] in _SERVER_MODULES:
+            print(
+                f"facetrack: error: {exc.name} is missing: this is a client-only install; "
+                "the service needs pip install 'facetrack[server]'",
+                file=sys.stderr,
+            )
+            return 2
+        raise
     except BrokenPipeError:  # `facetrack fba decode x.fba | head`: the reader had enough
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())  # no second error when Python flushes at exit
