@@ -31,12 +31,14 @@ from fastapi.responses import JSONResponse, Response, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from starlette.websockets import WebSocketDisconnect
 
-from service.session import SessionFrame, SessionOptions
+from service.session import SessionOptions
 
 from .compute import (
     ComputeLost,
     Frame,
     ProcessHost,
+    ReplyOptions,
+    Served,
     SessionHandle,
     ThreadHost,
     UploadHandle,
@@ -55,11 +57,9 @@ from .protocol import (
     FbaOptions,
     FrameEncoding,
     FrameFlag,
-    FrameReply,
     Hello,
     Mode,
     Ready,
-    ResumeState,
     UploadDone,
     UploadProgress,
     unpack_frame,
@@ -105,6 +105,16 @@ class _Gate:
         self.n_open -= 1
 
 
+def _process_host(settings: WebSettings, n_compute: int) -> ProcessHost:
+    return ProcessHost(
+        settings.model_path,
+        n_compute,
+        n_detect=settings.detect_processes,
+        detect_nice=settings.detect_nice,
+        heavy_pixels=settings.heavy_pixels,
+    )
+
+
 def create_app(settings: WebSettings | None = None, *, model: Any = None) -> FastAPI:
     """Build the service.
 
@@ -136,7 +146,7 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
             # process needs none, unless the file is missing and must be built first.
             if model is None and not _model_file(settings).exists():
                 await loop.run_in_executor(pool, load_service_model, settings)
-            host = ProcessHost(settings.model_path, n_compute)
+            host = _process_host(settings, n_compute)
             try:
                 await host.start()
             except ComputeLost:
@@ -146,7 +156,7 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
                 # an outdated default model: rebuilt here once, then loaded by the children
                 log.warning("compute processes could not load the model; rebuilding it")
                 await loop.run_in_executor(pool, load_service_model, settings)
-                host = ProcessHost(settings.model_path, n_compute)
+                host = _process_host(settings, n_compute)
                 await host.start()
         else:
             loaded = model
@@ -435,7 +445,9 @@ class _Connection:
             hello.frame.encoding, hello.frame.width, hello.frame.height, self.settings.max_pixels
         )
         options = session_options(hello.fps, hello.fba, hello.calibration)
-        self.session = await self.host.open(uuid.uuid4().hex, options)
+        o = hello.outputs
+        reply = ReplyOptions(json_params=o.json_params, points=o.points, fap=o.fap, fba=o.fba)
+        self.session = await self.host.open(uuid.uuid4().hex, options, self.spec, reply)
         header = b""
         if hello.resume is not None:
             r = hello.resume
@@ -555,7 +567,7 @@ class _Connection:
                 )
                 continue
             try:
-                check_payload(self.spec, payload)
+                width, height = check_payload(self.spec, payload)
             except FrameError as exc:
                 await self._error(exc.code, str(exc), seq)
                 continue
@@ -563,7 +575,7 @@ class _Connection:
             if self.pending_reset:
                 flags |= FrameFlag.RESET
                 self.pending_reset = False
-            frame = Frame(seq, flags, ts, bytes(payload), t_recv)
+            frame = Frame(seq, flags, ts, bytes(payload), t_recv, width * height)
             if hello.mode is Mode.LOSSLESS:
                 await self._put(frame, worker)
             else:
@@ -590,7 +602,9 @@ class _Connection:
     async def _process_loop(self, hello: Hello) -> None:
         period = 1.0 / self.settings.max_fps if self.settings.max_fps > 0 else 0.0
         next_start = 0.0
-        mode = str(hello.mode)
+        m = self.metrics
+        frames_metric = m.frames.labels(mode=str(hello.mode))
+        want_fba = hello.outputs.fba
         while True:
             if period:  # the per-session frame-rate limit: live drops, lossless slows down
                 wait = next_start - time.perf_counter()
@@ -600,54 +614,48 @@ class _Connection:
             if frame is None:
                 return
             next_start = time.perf_counter() + period
-            assert self.session is not None and self.spec is not None
+            assert self.session is not None
             pub = self.pub
-            with_points = hello.outputs.points
             if pub is not None:
                 if pub.take_intra_request():  # a watcher joined: start it at an intra frame
                     frame.flags |= FrameFlag.INTRA
-                with_points = with_points or pub.needs_snapshot
+                frame.snapshot = pub.needs_snapshot
             try:
-                out = await self.session.track(self.spec, frame, with_points)
+                out = await self.session.track(frame)
             except FrameError as exc:
                 await self._error(exc.code, str(exc), frame.seq)
                 continue
             self.n_frames += 1
             self.last_seq = frame.seq
             self.last_ts_done = frame.timestamp_ms
-            m = self.metrics
-            m.frames.labels(mode=mode).inc()
+            frames_metric.inc()
             m.track_time.observe(out.track_ms / 1000.0)
             if out.reinit:
                 m.reinits.inc()
             latency_ms = (time.perf_counter() - frame.t_recv) * 1000.0
             m.latency.observe(latency_ms / 1000.0)
-            reply = self._reply(hello, frame, out.frame, latency_ms)
-            fba = out.frame.chunk if hello.outputs.fba else b""
-            await self._send(reply, fba)
+            reply = self._reply(out, latency_ms)
+            await self._send(reply, out.chunk if want_fba else b"")
             if pub is not None:
-                self._publish(pub, frame, out.frame)
-            cal = out.calibration
-            if cal is not None and cal != self.calibration:
-                self.calibration = cal
-                await self._send(CalibrationReply(calibration=cal).model_dump_json())
+                self._publish(pub, frame, out)
+            if out.calibration is not None:
+                self.calibration = out.calibration
+                await self._send(CalibrationReply(calibration=out.calibration).model_dump_json())
 
-    def _publish(self, pub: Publication, frame: Frame, sf: SessionFrame) -> None:
+    def _publish(self, pub: Publication, frame: Frame, out: Served) -> None:
         """Hand one frame to the room (never waits; see service.web.rooms)."""
-        chunk = sf.chunk
+        chunk = out.chunk
         if self.room_splice_first:  # the room splices at byte 1 of an intra chunk
             chunk = b"\x7f" + chunk
             self.room_splice_first = False
-        status = str(sf.result.status)
-        meta = {"seq": frame.seq, "timestamp_ms": frame.timestamp_ms, "status": status}
-        pub.frame(meta, chunk, sf.intra, sf.tail)
-        points = sf.result.points
+        meta = {"seq": frame.seq, "timestamp_ms": frame.timestamp_ms, "status": out.status}
+        pub.frame(meta, chunk, out.intra, out.tail)
         if (
             pub.needs_snapshot
-            and status == "tracking"
+            and out.status == "tracking"
             and self.spec is not None
             and self.spec.encoding is FrameEncoding.JPEG
-            and points.shape[0] > 0
+            and out.points
         ):
             width, height = image_size(FrameEncoding.JPEG, frame.payload)
             pub.snapshot(
@@ -657,43 +665,25 @@ class _Connection:
                         "jpeg_base64": base64.b64encode(frame.payload).decode("ascii"),
                         "width": width,
                         "height": height,
-                        "points": [[round(x, 2), round(y, 2)] for x, y in points.tolist()],
+                        "points": out.points,
                     }
                 )
             )
 
-    def _reply(self, hello: Hello, frame: Frame, sf: SessionFrame, latency_ms: float) -> str:
-        r = sf.result
-        o = hello.outputs
-        d = r.to_json(with_points=o.points) if (o.json_params or o.points) else {}
-        reply = FrameReply(
-            seq=frame.seq,
-            timestamp_ms=frame.timestamp_ms,
-            status=str(r.status),
-            pose=d.get("pose") if o.json_params else None,  # type: ignore[arg-type]
-            action_units=d.get("action_units") if o.json_params else None,  # type: ignore[arg-type]
-            faps={str(k): v for k, v in sf.faps.items()} if (o.json_params or o.fap) else None,
-            error=d.get("error") if o.json_params else None,  # type: ignore[arg-type]
-            n_iters=r.n_iters if o.json_params else None,
-            converged=r.converged if o.json_params else None,
-            points=d.get("points") if o.points else None,  # type: ignore[arg-type]
-            track_ms=round(sf.track_ms, 3),
-            latency_ms=round(latency_ms, 3),
-            n_dropped=self.n_dropped,
-            fba_bytes=len(sf.chunk) if o.fba else 0,
-            fba_tail=sf.tail.hex() if o.fba else "",
-            intra=sf.intra,
-            resume=ResumeState(
-                session_id=self.session_id,
-                n_frames=self.n_frames,
-                n_dropped=self.n_dropped,
-                last_seq=self.last_seq,
-                last_timestamp_ms=self.last_ts_done,
-                fba_t0_ms=sf.clock[0],
-                fba_next_pts_ms=sf.clock[1],
-            ),
+    def _reply(self, out: Served, latency_ms: float) -> str:
+        """The frame reply: the compute side's JSON plus this connection's fields.
+
+        Equal to ``FrameReply.model_dump_json(exclude_none=True)``, without pydantic.
+        """
+        ts = "" if self.last_ts_done is None else f',"last_timestamp_ms":{self.last_ts_done}'
+        t0, next_pts = out.clock
+        return (
+            f'{out.reply_json},"latency_ms":{round(latency_ms, 3)!r},'
+            f'"n_dropped":{self.n_dropped},"resume":{{"session_id":{json.dumps(self.session_id)},'
+            f'"n_frames":{self.n_frames},"n_dropped":{self.n_dropped},'
+            f'"last_seq":{self.last_seq}{ts},"fba_t0_ms":{int(t0)},'
+            f'"fba_next_pts_ms":{float(next_pts)!r}}}}}'
         )
-        return reply.model_dump_json(exclude_none=True)
 
 
 def session_options(
