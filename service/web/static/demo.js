@@ -18,7 +18,7 @@ const MAX_LATENCIES = 5000;
 
 const state = (window.facetrack = {
   status: null, nReplies: 0, nPointsDrawn: 0, lastPoints: null, errors: [], reconnects: 0,
-  far: { source: null, nDrawn: 0, state: null, textured: false, lastFaps: null },
+  far: { source: null, nDrawn: 0, state: null, textured: false, lastFaps: null, nEnded: 0 },
   latencies: [], // camera frame -> far-end frame painted, ms
   ownLatencies: [], // frame sent -> reply, ms
   session: null, watcher: null, model: null, connected: false, closed: null,
@@ -63,6 +63,7 @@ function drawFar(fbaFrame, timestampMs) {
   farFace.draw(faps);
   state.far.nDrawn += 1;
   state.far.lastFaps = Object.fromEntries(faps);
+  state.far.mouth = mouthBox(farFace.lastPoints);
   $("farFrames").textContent = String(state.far.nDrawn);
   if (timestampMs !== undefined && timestampMs !== null) {
     requestAnimationFrame(() => {
@@ -72,6 +73,13 @@ function drawFar(fbaFrame, timestampMs) {
       $("farLat").textContent = `${ms} ms`;
     });
   }
+}
+
+// the outer lip contour's box on the far-end canvas (feature points 8.1-8.4), for checks
+function mouthBox(xy) {
+  const fp = player.featurePoints;
+  const at = (name, a) => xy[2 * fp[name][0] + a];
+  return [at("8.4", 0), at("8.1", 1), at("8.3", 0), at("8.2", 1)];
 }
 
 async function textureFrom(source, points) {
@@ -90,7 +98,25 @@ let camera = null;
 let session = null;
 let watcher = null;
 let capturing = false;
-let haveSnapshot = false;
+let stopping = false;
+let snapshot = { score: Infinity, nTracking: 0 };
+const SNAPSHOT_FRAMES = 50; // the texture is the most neutral, frontal face of these
+
+// the own stream's texture: among the first tracked frames, the one closest to a neutral,
+// frontal face (a snapshot taken mid-grimace would carry the grimace into every frame)
+function pickSnapshot(reply) {
+  snapshot.nTracking += 1;
+  if (snapshot.nTracking > SNAPSHOT_FRAMES) return;
+  const p = reply.pose || {};
+  const aus = Object.values(reply.action_units || {});
+  const score = aus.reduce((a, v) => a + Math.abs(v), 0) +
+    2 * (Math.abs(p.rx || 0) + Math.abs(p.ry || 0) + Math.abs(p.rz || 0));
+  if (score >= snapshot.score - 0.02) return;
+  const slot = ring.find((s) => s.seq === reply.seq && !s.busy);
+  if (!slot) return;
+  snapshot.score = score;
+  textureFrom(slot.canvas, reply.points).catch((err) => log(`texture: ${err}`));
+}
 
 function captureCanvas(w, h) {
   let slot = ring.find((s) => !s.busy && s.canvas.width === w && s.canvas.height === h);
@@ -230,6 +256,9 @@ function startSession() {
     const { reply, fbaFrame, sentAt } = e.detail;
     state.nReplies += 1;
     state.status = reply.status;
+    state.lastReplyFaps = reply.faps || null;
+    if (state.firstReplyTs === undefined) state.firstReplyTs = reply.timestamp_ms;
+    state.lastReplyTs = reply.timestamp_ms;
     if (sentAt) {
       state.ownLatencies.push(nowMs() - sentAt);
       if (state.ownLatencies.length > MAX_LATENCIES) state.ownLatencies.shift();
@@ -238,15 +267,9 @@ function startSession() {
     showParams(reply);
     drawOverlay(reply.status === "detecting" || reply.status === "lost" ? null : reply.points);
     $("fbaBytes").textContent = `${session._decoder.bytes.length} B`;
-    if (!watcher) {
+    if (state.far.source === "own") {
       drawFar(fbaFrame, reply.timestamp_ms);
-      if (!haveSnapshot && reply.status === "tracking" && reply.points) {
-        const slot = ring.find((s) => s.seq === reply.seq && !s.busy);
-        if (slot) {
-          haveSnapshot = true;
-          textureFrom(slot.canvas, reply.points).catch((err) => log(`texture: ${err}`));
-        }
-      }
+      if (reply.status === "tracking" && reply.points) pickSnapshot(reply);
     }
   });
   return session.connect();
@@ -255,9 +278,10 @@ function startSession() {
 function startWatcher(room) {
   $("farTitle").textContent = `room ${room}`;
   state.far.source = `room:${room}`;
-  watcher = new RoomWatcher(`${wsBase}/v1/rooms/${encodeURIComponent(room)}`, {
+  const w = new RoomWatcher(`${wsBase}/v1/rooms/${encodeURIComponent(room)}`, {
     apiKey: $("key").value || null,
   });
+  watcher = w;
   state.watcher = watcher;
   const show = (s) => {
     state.far.state = s;
@@ -276,15 +300,26 @@ function startWatcher(room) {
     await textureFrom(new Blob([bytes], { type: "image/jpeg" }), s.points).catch((err) => log(`snapshot: ${err}`));
   });
   watcher.addEventListener("frame", (e) => drawFar(e.detail.fbaFrame, e.detail.msg.timestamp_ms));
-  watcher.addEventListener("end", () => show("the publisher left"));
+  watcher.addEventListener("end", () => {
+    state.far.nEnded += 1;
+    show("the publisher left");
+  });
   watcher.addEventListener("reconnecting", (e) => show(`reconnecting (${e.detail.attempt})…`));
   watcher.addEventListener("error", (e) => log(`room: ${e.detail.message}`));
-  watcher.addEventListener("close", (e) => show(`closed ${e.detail.code ?? ""} ${e.detail.reason || ""}`));
-  return watcher.connect();
+  watcher.addEventListener("close", (e) => {
+    show(`closed ${e.detail.code ?? ""} ${e.detail.reason || ""}`);
+    // a call goes on: watch the room again for the next publisher
+    if (watcher === w && !stopping) {
+      watcher = null;
+      setTimeout(() => startWatcher(room).catch((err) => log(`room: ${err.reason || err}`)), 1000);
+    }
+  });
+  return w.connect();
 }
 
 async function start() {
   $("start").disabled = true;
+  stopping = false;
   try {
     if (!player) await loadModel();
     const watch = $("watch").value.trim();
@@ -306,6 +341,7 @@ async function start() {
 
 async function stop() {
   capturing = false;
+  stopping = true;
   $("stop").disabled = true;
   if (session && !session.closed) {
     try {
