@@ -21,6 +21,7 @@ const state = (window.facetrack = {
   far: { source: null, nDrawn: 0, state: null, textured: false, lastFaps: null, nEnded: 0 },
   latencies: [], // camera frame -> far-end frame painted, ms
   ownLatencies: [], // frame sent -> reply, ms
+  captureToSend: [], // camera frame -> JPEG sent, ms
   session: null, watcher: null, model: null, connected: false, closed: null,
 });
 
@@ -142,6 +143,8 @@ async function sendOne(captureMs) {
   slot.busy = false;
   if (!session || !session.connected || session.closed) return;
   slot.seq = session.sendFrame(bytes, { timestampMs: captureMs });
+  state.captureToSend.push(nowMs() - captureMs); // camera frame -> its JPEG on the socket
+  if (state.captureToSend.length > MAX_LATENCIES) state.captureToSend.shift();
 }
 
 function window_() {
@@ -153,6 +156,7 @@ function onCameraFrame(now, meta) {
   scheduleFrame();
   if (!session || !session.connected || session.inFlight >= window_()) return;
   const t = meta && meta.captureTime ? meta.captureTime : now;
+  state.captureClock = meta && meta.captureTime ? "captureTime" : "frame callback";
   sendOne(Math.floor(performance.timeOrigin + t)).catch((e) => log(`capture: ${e}`));
 }
 
