@@ -101,9 +101,9 @@ def fba_from_page(page) -> tuple[bytes, int]:
 
 
 def test_page_tracks_a_face_and_plays_it_at_the_far_end(serve, new_page):
-    from service.fap.fba import decode
+    from service.fap.fba import decode, format_frames
 
-    page = new_page(serve.url + "/?autostart=1")
+    page = new_page(serve.url + "/?autostart=1&record=1")
     wait_for(page, "facetrack.status === 'tracking' && facetrack.nPointsDrawn === 113", 60,
              "the tracker to reach tracking with 113 points on screen")
     wait_for(page, "facetrack.far.nDrawn > 50 && facetrack.far.textured", 60,
@@ -129,6 +129,10 @@ def test_page_tracks_a_face_and_plays_it_at_the_far_end(serve, new_page):
     data, n_planes = fba_from_page(page)
     frames = decode(data)
     assert len(frames) == n_planes
+    # frame for frame, the page's incremental JS decoding equals our Python decoder's
+    lines = page.evaluate("facetrack.fbaLines.slice()")  # read after the bytes: maybe more
+    py_lines = format_frames(frames).splitlines()
+    assert lines[: len(py_lines)] == py_lines
     # the stream clock: the last frame plays at its capture time (within a frame period)
     span = fba_from_page.span_ms
     assert abs(frames[-1].pts_ms - span) <= 40, (frames[-1].pts_ms, span)

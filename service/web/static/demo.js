@@ -4,7 +4,7 @@
 // texture=0 (shaded far end). State for tests and benchmarks: window.facetrack.
 
 import { FacetrackSession, RoomWatcher, nowMs } from "./facetrack.js";
-import { interpolated } from "./fba.js";
+import { formatFrame, interpolated } from "./fba.js";
 import { FaceRenderer, FapPlayer } from "./player.js";
 
 const $ = (id) => document.getElementById(id);
@@ -15,6 +15,7 @@ const AU_ORDER = [
   "outer_brow_raiser", "eyes_closed",
 ];
 const MAX_LATENCIES = 5000;
+const record = params.get("record") === "1";
 
 const state = (window.facetrack = {
   status: null, nReplies: 0, nPointsDrawn: 0, lastPoints: null, errors: [], reconnects: 0,
@@ -22,6 +23,7 @@ const state = (window.facetrack = {
   latencies: [], // camera frame -> far-end frame painted, ms
   ownLatencies: [], // frame sent -> reply, ms
   captureToSend: [], // camera frame -> JPEG sent, ms
+  fbaLines: [], // with ?record=1: every FBA frame the page decoded, in the test-vector format
   session: null, watcher: null, model: null, connected: false, closed: null,
 });
 
@@ -257,7 +259,8 @@ function startSession() {
   });
   session.addEventListener("error", (e) => log(`${e.detail.code}: ${e.detail.message}`));
   session.addEventListener("frame", (e) => {
-    const { reply, fbaFrame, sentAt } = e.detail;
+    const { reply, fbaFrame, fbaFrames, sentAt } = e.detail;
+    if (record) state.fbaLines.push(...fbaFrames.map(formatFrame)); // tests: the page's decode
     state.nReplies += 1;
     state.status = reply.status;
     state.lastReplyFaps = reply.faps || null;
