@@ -167,7 +167,7 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
         if settings.rooms_redis_url:
             from .relay import RedisRelay
 
-            relay = RedisRelay(settings.rooms_redis_url, app.state.rooms, settings)
+            relay = RedisRelay(settings.rooms_redis_url, app.state.rooms, settings, metrics)
             await relay.start()
             app.state.rooms.relay = relay
         app.state.ready = True

@@ -84,6 +84,13 @@ class Metrics:
             ["reason"],
             registry=r,
         )
+        self.relay_latency = Histogram(
+            "facetrack_room_relay_seconds",
+            "Room frame relayed through Redis: published on the publisher's replica to "
+            "dispatched on this one.",
+            buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 1.0),
+            registry=r,
+        )
         self.watcher_drops = Counter(
             "facetrack_room_watcher_frames_dropped",
             "Room frames not sent to a slow watcher (it restarts at an intra frame).",

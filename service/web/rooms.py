@@ -230,6 +230,7 @@ class RoomRelay(Protocol):
     def ended(self, room: str, session_id: str) -> None: ...
     def want_intra(self, room: str) -> None: ...
     def watch(self, room: str) -> None: ...
+    async def catch_up(self, room: str) -> None: ...
     def unwatch(self, room: str) -> None: ...
 
 
@@ -375,20 +376,28 @@ class RoomHub:
             self.relay.published(info.room, info)
         return Publication(self, room, info)
 
-    def attach(self, name: str) -> Watcher:
-        """Add a watcher; it gets the room state now and the stream from the next intra."""
+    async def attach(self, name: str) -> Watcher:
+        """Add a watcher; it gets the room state now and the stream from the next intra.
+
+        With a relay, the first watcher of a room that has no publisher here subscribes to
+        the room's events and reads a remote publisher's info first, so the state it gets is
+        ``live`` when someone publishes on another replica.
+        """
         room = self._room(name)
         w = Watcher(name, self.max_watcher_queue)
         first_watcher = not room.watchers
         room.watchers.add(w)
         self.n_watchers += 1
-        state = "live" if room.publisher is not None else "waiting"
-        w._push(_Item(json.dumps({"type": "room", "room": name, "state": state})))
-        if room.publisher is not None:
-            w.start(room.publisher, room.snapshot)
-            self.request_intra(room)
         if self.relay is not None and first_watcher and not room.local:
             self.relay.watch(name)
+            with contextlib.suppress(Exception):
+                async with asyncio.timeout(2.0):
+                    await self.relay.catch_up(name)
+        state = "live" if room.publisher is not None else "waiting"
+        w.queue.appendleft(_Item(json.dumps({"type": "room", "room": name, "state": state})))
+        if room.publisher is not None and w.publisher_sid is None:
+            w.start(room.publisher, room.snapshot)
+            self.request_intra(room)
         return w
 
     def detach(self, w: Watcher) -> None:
@@ -411,8 +420,13 @@ class RoomHub:
 
     # -- what a relay feeds in (a publisher on another replica) ----------------------------
 
-    def remote_published(self, info: PublisherInfo, snapshot: str | None = None) -> None:
-        """A publisher on another replica is live (relay)."""
+    def remote_published(
+        self, info: PublisherInfo, snapshot: str | None = None, *, late: bool = True
+    ) -> None:
+        """A publisher on another replica is live (relay).
+
+        ``late``: it was already streaming, so the watchers here need an intra frame.
+        """
         room = self.rooms.get(info.room)
         if room is None or room.local:
             return
@@ -421,7 +435,7 @@ class RoomHub:
         room.go_live(info, local=False)
         if snapshot is not None:
             room.set_snapshot(snapshot)
-        if self.relay is not None and room.watchers:
+        if late and self.relay is not None and room.watchers:
             self.relay.want_intra(info.room)
 
     def remote_snapshot(self, name: str, text: str) -> None:
@@ -507,7 +521,7 @@ async def serve_watcher(
         return await refuse(
             CloseCode.TRY_AGAIN_LATER, f"server has {settings.max_watchers} watchers", "busy"
         )
-    w = hub.attach(name)
+    w = await hub.attach(name)
     metrics.watchers_active.inc()
     sender = asyncio.create_task(w.run(ws, settings.send_timeout_s, settings.idle_timeout_s))
     receiver = asyncio.create_task(_drain(ws))

@@ -276,7 +276,7 @@ def test_slow_watcher_is_resynchronised_and_never_blocks_the_publisher():
     async def main():
         hub = RoomHub(max_watcher_queue=5)
         pub = hub.publish(PublisherInfo("s", "sid", 25.0, {"ES": 1.0}))
-        fast, slow = hub.attach("s"), hub.attach("s")
+        fast, slow = await hub.attach("s"), await hub.attach("s")
         fast_ws, slow_ws = _StuckSocket(), _StuckSocket()
         fast_ws.open.set()
         t_fast = asyncio.create_task(fast.run(fast_ws, 30.0, 30.0))
@@ -317,7 +317,7 @@ def test_stuck_watcher_is_closed_4009():
     async def main():
         hub = RoomHub(max_watcher_queue=5)
         hub.publish(PublisherInfo("t", "sid", 25.0, {}))
-        w = hub.attach("t")
+        w = await hub.attach("t")
         return await w.run(_StuckSocket(), 0.2, 30.0)
 
     assert asyncio.run(main()) == CloseCode.NOT_READING
