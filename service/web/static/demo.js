@@ -4,7 +4,7 @@
 // texture=0 (shaded far end). State for tests and benchmarks: window.facetrack.
 
 import { FacetrackSession, RoomWatcher, nowMs } from "./facetrack.js";
-import { interpolated } from "./fba.js";
+import { formatFrame, interpolated } from "./fba.js";
 import { FaceRenderer, FapPlayer } from "./player.js";
 
 const $ = (id) => document.getElementById(id);
@@ -15,12 +15,15 @@ const AU_ORDER = [
   "outer_brow_raiser", "eyes_closed",
 ];
 const MAX_LATENCIES = 5000;
+const record = params.get("record") === "1";
 
 const state = (window.facetrack = {
   status: null, nReplies: 0, nPointsDrawn: 0, lastPoints: null, errors: [], reconnects: 0,
   far: { source: null, nDrawn: 0, state: null, textured: false, lastFaps: null, nEnded: 0 },
   latencies: [], // camera frame -> far-end frame painted, ms
   ownLatencies: [], // frame sent -> reply, ms
+  captureToSend: [], // camera frame -> JPEG sent, ms
+  fbaLines: [], // with ?record=1: every FBA frame the page decoded, in the test-vector format
   session: null, watcher: null, model: null, connected: false, closed: null,
 });
 
@@ -142,6 +145,8 @@ async function sendOne(captureMs) {
   slot.busy = false;
   if (!session || !session.connected || session.closed) return;
   slot.seq = session.sendFrame(bytes, { timestampMs: captureMs });
+  state.captureToSend.push(nowMs() - captureMs); // camera frame -> its JPEG on the socket
+  if (state.captureToSend.length > MAX_LATENCIES) state.captureToSend.shift();
 }
 
 function window_() {
@@ -153,6 +158,7 @@ function onCameraFrame(now, meta) {
   scheduleFrame();
   if (!session || !session.connected || session.inFlight >= window_()) return;
   const t = meta && meta.captureTime ? meta.captureTime : now;
+  state.captureClock = meta && meta.captureTime ? "captureTime" : "frame callback";
   sendOne(Math.floor(performance.timeOrigin + t)).catch((e) => log(`capture: ${e}`));
 }
 
@@ -253,7 +259,8 @@ function startSession() {
   });
   session.addEventListener("error", (e) => log(`${e.detail.code}: ${e.detail.message}`));
   session.addEventListener("frame", (e) => {
-    const { reply, fbaFrame, sentAt } = e.detail;
+    const { reply, fbaFrame, fbaFrames, sentAt } = e.detail;
+    if (record) state.fbaLines.push(...fbaFrames.map(formatFrame)); // tests: the page's decode
     state.nReplies += 1;
     state.status = reply.status;
     state.lastReplyFaps = reply.faps || null;
