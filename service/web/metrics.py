@@ -46,6 +46,12 @@ class Metrics:
         self.sessions_refused = Counter(
             "facetrack_sessions_refused", "Sessions closed at the hello.", ["reason"], registry=r
         )
+        self.sessions_closed = Counter(
+            "facetrack_sessions_closed",
+            "WebSocket sessions the server closed, by close code (4009: client not reading).",
+            ["code"],
+            registry=r,
+        )
         self.compute_lost = Counter(
             "facetrack_sessions_compute_lost",
             "Sessions ended because their compute process died.",
@@ -82,6 +88,13 @@ class Metrics:
             "facetrack_room_watchers_refused",
             "Watchers refused or closed early.",
             ["reason"],
+            registry=r,
+        )
+        self.relay_latency = Histogram(
+            "facetrack_room_relay_seconds",
+            "Room frame relayed through Redis: published on the publisher's replica to "
+            "dispatched on this one.",
+            buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 1.0),
             registry=r,
         )
         self.watcher_drops = Counter(

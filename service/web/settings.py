@@ -79,6 +79,26 @@ class WebSettings:
         feeding the compute processes; more only with ``thread`` compute).
     host, port : str, int
         Where ``facetrack serve`` listens.
+    max_header_bytes : int
+        Largest request line + headers of an HTTP request (also a WebSocket handshake);
+        more is answered 431 and the connection closed (``facetrack serve``'s protocol).
+    header_timeout_s : float
+        The request line and headers must arrive within this many seconds of the connection
+        opening (or of the previous response's end); else 408 and close (slowloris, idle
+        connections without a request).
+    body_timeout_s : float
+        An upload whose body sends nothing for this long is answered 408.
+    max_jpeg_scans : int
+        Most scans of a progressive JPEG frame (each costs a pass over the whole image);
+        more is refused with ``too_complex``.
+    protect_docs_metrics : bool
+        ``/metrics``, ``/docs``, ``/redoc`` and ``/openapi.json`` need an API key too (when
+        ``api_keys`` is set): ``X-API-Key``, ``Authorization: Bearer`` or HTTP Basic with the
+        key as password (what a browser prompts for). ``/healthz`` and ``/readyz`` are
+        always open.
+    ws_send_buffer_bytes : int
+        Kernel send buffer of each WebSocket connection (``SO_SNDBUF``; 0: the kernel's
+        autotuning, up to 4 MiB): what a client that stops reading can hold.
     max_watchers : int
         Room watchers (``/v1/rooms/{room}``) per worker process; more get close 1013.
     max_watcher_queue : int
@@ -116,6 +136,12 @@ class WebSettings:
     workers: int = 1
     host: str = "127.0.0.1"
     port: int = 8000
+    max_header_bytes: int = 64 * 1024
+    header_timeout_s: float = 10.0
+    body_timeout_s: float = 30.0
+    max_jpeg_scans: int = 16
+    protect_docs_metrics: bool = False
+    ws_send_buffer_bytes: int = 256 * 1024
     max_watchers: int = 256
     max_watcher_queue: int = 50
     allowed_origins: frozenset[str] = field(default_factory=frozenset)
@@ -133,11 +159,15 @@ class WebSettings:
             "max_upload_bytes",
             "max_upload_frames",
             "workers",
+            "max_header_bytes",
+            "max_jpeg_scans",
             "max_watchers",
             "max_watcher_queue",
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"FACETRACK_{name.upper()} must be at least 1")
+        if self.ws_send_buffer_bytes < 0:
+            raise ValueError("FACETRACK_WS_SEND_BUFFER_BYTES must be 0 (autotuning) or more")
         if self.detect_processes not in (0, 1):
             raise ValueError("FACETRACK_DETECT_PROCESSES must be 0 or 1")
         if not 0 <= self.detect_nice <= 19:
@@ -146,7 +176,7 @@ class WebSettings:
             raise ValueError("FACETRACK_HEAVY_PIXELS must be at least 1")
         if self.compute_processes < 0:
             raise ValueError("FACETRACK_COMPUTE_PROCESSES must be 0 (one per CPU) or more")
-        for name in ("idle_timeout_s", "send_timeout_s"):
+        for name in ("idle_timeout_s", "send_timeout_s", "header_timeout_s", "body_timeout_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"FACETRACK_{name.upper()} must be positive")
         if self.compute not in ("thread", "process"):
@@ -195,7 +225,7 @@ def settings_from_env(environ: Mapping[str, str] | None = None) -> WebSettings:
                 )
             elif f.name in ("model_path", "ssl_certfile", "ssl_keyfile"):
                 kwargs[f.name] = Path(raw)
-            elif f.name == "ws_deflate":
+            elif f.type in ("bool", bool):
                 low = raw.strip().lower()
                 if low not in ("1", "true", "yes", "on", "0", "false", "no", "off"):
                     raise ValueError("expected 1/true/yes/on or 0/false/no/off")
