@@ -46,8 +46,10 @@ from numba import njit  # noqa: E402  (after the cache is seeded)
 __all__ = [
     "FrameSpec",
     "face_frame",
+    "face_frame_reference",
     "frame_transform",
     "orientation_maps",
+    "orientation_maps_reference",
     "sample_descriptors",
     "warm_up",
 ]
@@ -131,6 +133,12 @@ def face_frame(
     more than 4/3, the region is first halved with ``pyrDown`` (Gaussian, then decimation)
     as often as needed, so small and large faces look alike in the frame.
 
+    The region is the square of half-width ``0.75 size / k`` around the face (clipped to
+    the image), but only the part of it the frame's pixels read (through the pyramid's
+    5-tap filters and the bilinear warp) is converted and reduced, cut on the square's own
+    decimation grid: the frame is the one the whole square gives
+    (:func:`face_frame_reference`, tested equal), at about half the work for upright faces.
+
     Parameters
     ----------
     image : ndarray of shape (H, W) or (H, W, 3), uint8
@@ -143,6 +151,68 @@ def face_frame(
     frame : ndarray of shape (size, size), float32
     affine : ndarray of shape (2, 3), float64
         Image → frame map.
+    """
+    _, _, rz, tx, ty, scale = pose
+    k = spec.ref_scale / scale
+    h, w = image.shape[:2]
+    half = 0.75 * spec.size / k + 2.0
+    x0, x1 = int(max(0, tx - half)), int(min(w, tx + half + 1))
+    y0, y1 = int(max(0, ty - half)), int(min(h, ty + half + 1))
+    if x1 - x0 < 2 or y1 - y0 < 2:  # the face is off the image: use a border strip
+        x0, x1 = max(0, min(x0, w - 2)), max(2, min(x1, w))
+        y0, y1 = max(0, min(y0, h - 2)), max(2, min(y1, h))
+    # pyramid levels as the whole square would get them
+    n, rh, rw = 0, y1 - y0, x1 - x0
+    while k * 2**n < 0.75 and min(rh, rw) >= 8:
+        rh, rw = (rh + 1) // 2, (rw + 1) // 2
+        n += 1
+    f = 0.5**n
+    lin = _frame_linear(spec, rz, k)
+    centre = np.array([spec.size / 2.0, spec.size / 2.0 + spec.centre_y * spec.ref_scale])
+    # the frame's corners in image pixels, then what each level must hold: the bilinear
+    # warp reads floor(u) .. floor(u) + 1 (plus one for its fixed-point rounding); a level
+    # pixel i reads pixels 2i - 2 .. 2i + 2 of the level below
+    s1 = spec.size - 1.0
+    corners = (lin.T / (k * k)) @ (_CORNERS * s1 - centre[:, None])  # lin is k x a rotation
+    lo = (corners.min(axis=1) + (tx, ty) - (x0, y0)) * f
+    hi = (corners.max(axis=1) + (tx, ty) - (x0, y0)) * f
+    lo_x, lo_y = int(np.floor(lo[0])) - 2, int(np.floor(lo[1])) - 2
+    hi_x, hi_y = int(np.floor(hi[0])) + 3, int(np.floor(hi[1])) + 3
+    for _ in range(n):
+        lo_x, lo_y, hi_x, hi_y = 2 * lo_x - 2, 2 * lo_y - 2, 2 * hi_x + 2, 2 * hi_y + 2
+    step = 1 << n  # keep the square's decimation phase
+    cx0 = x0 + max(0, lo_x // step * step)
+    cy0 = y0 + max(0, lo_y // step * step)
+    cx1, cy1 = min(x1, x0 + hi_x + 1), min(y1, y0 + hi_y + 1)
+    if cx1 - cx0 >= 2 and cy1 - cy0 >= 2:
+        x0, y0, x1, y1 = cx0, cy0, cx1, cy1
+    roi = image[y0:y1, x0:x1]
+    if roi.ndim == 3:
+        roi = cv2.cvtColor(roi, cv2.COLOR_BGR2GRAY)
+    # roi pixel (u, v) = image (x0 + u, y0 + v); pyrDown's output pixel i is centred on input
+    # pixel 2 i, so after n levels u' = u / 2^n
+    for _ in range(n):
+        roi = cv2.pyrDown(roi)
+    # image -> roi (level n): p' = f (p - o);  frame = (lin / f) p' + t
+    o = np.array([x0, y0], dtype=np.float64)
+    a_roi = np.empty((2, 3))
+    a_roi[:, :2] = lin / f
+    a_roi[:, 2] = centre - lin @ (np.array([tx, ty]) - o)
+    frame = cv2.warpAffine(roi, a_roi, (spec.size, spec.size), flags=cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)
+    a_full = np.empty((2, 3))
+    a_full[:, :2] = lin
+    a_full[:, 2] = centre - lin @ np.array([tx, ty])
+    return frame.astype(np.float32), a_full
+
+
+def face_frame_reference(
+    image: NDArray[np.uint8], spec: FrameSpec, pose: NDArray[np.float64]
+) -> tuple[NDArray[np.float32], NDArray[np.float64]]:
+    """:func:`face_frame` over the whole region around the face (the reference).
+
+    The frame as the model was first trained with it: the square region of half-width
+    ``0.75 size / k`` around the face, converted to grey and reduced as a whole.
     """
     _, _, rz, tx, ty, scale = pose
     k = spec.ref_scale / scale
@@ -178,6 +248,9 @@ def face_frame(
     return frame.astype(np.float32), a_full
 
 
+_CORNERS = np.array([[0.0, 1.0, 0.0, 1.0], [0.0, 0.0, 1.0, 1.0]])
+
+
 def _frame_linear(spec: FrameSpec, rz: float, k: float) -> NDArray[np.float64]:
     c, s = np.cos(rz), np.sin(rz)
     return np.array([[c, -s], [s, c]]) * k
@@ -186,9 +259,11 @@ def _frame_linear(spec: FrameSpec, rz: float, k: float) -> NDArray[np.float64]:
 def orientation_maps(frame: NDArray[np.float32], spec: FrameSpec) -> NDArray[np.float32]:
     """Cell-pooled, soft-binned signed gradient-orientation maps on a stride-2 grid.
 
-    Gradient magnitudes are soft-binned by orientation into ``n_bins`` bins and summed over
-    2x2 pixel blocks, then over ``cell/2`` x ``cell/2`` blocks (one compiled pass after
-    OpenCV's gradients).
+    Central-difference gradients (OpenCV's ``Sobel`` with ``ksize=1``, reflected border),
+    their magnitude and OpenCV's polynomial ``atan2`` (``cartToPolar``), magnitudes
+    soft-binned by orientation into ``n_bins`` bins and summed over 2x2 pixel blocks, then
+    over ``cell/2`` x ``cell/2`` blocks: one compiled pass (:func:`orientation_maps_reference`
+    is the same arithmetic through OpenCV; a test holds them equal).
 
     Returns
     -------
@@ -197,10 +272,115 @@ def orientation_maps(frame: NDArray[np.float32], spec: FrameSpec) -> NDArray[np.
         centre is frame pixel ``(2 j + cell/2 - 0.5, 2 i + cell/2 - 0.5)``;
         ``G = size/2 - cell/2 + 1``.
     """
+    f = frame if frame.dtype == np.float32 else frame.astype(np.float32)
+    return _orientation_cells(np.ascontiguousarray(f), spec.n_bins, spec.cell // 2)
+
+
+def orientation_maps_reference(frame: NDArray[np.float32],
+                               spec: FrameSpec) -> NDArray[np.float32]:
+    """:func:`orientation_maps` through OpenCV (``Sobel``, ``cartToPolar``) and one kernel.
+
+    The implementation the model was first trained with, kept as the reference of the fused
+    kernel.
+    """
     gx = cv2.Sobel(frame, cv2.CV_32F, 1, 0, ksize=1)
     gy = cv2.Sobel(frame, cv2.CV_32F, 0, 1, ksize=1)
     mag, ang = cv2.cartToPolar(gx, gy)
     return _pool_orientations(mag, ang, spec.n_bins, spec.cell // 2)
+
+
+# OpenCV's fastAtan32f (modules/core/src/mathfuncs_core.simd.hpp): a degree-7 polynomial in
+# degrees, scaled to radians; with FMA contraction allowed, the kernel's result equals
+# ``cv2.cartToPolar``'s bit for bit on every integer gradient pair (tested exhaustively).
+_ATAN_P1 = np.float32(0.9997878412794807 * np.float32(180 / np.pi))
+_ATAN_P3 = np.float32(-0.3258083974640975 * np.float32(180 / np.pi))
+_ATAN_P5 = np.float32(0.1555786518463281 * np.float32(180 / np.pi))
+_ATAN_P7 = np.float32(-0.04432655554792128 * np.float32(180 / np.pi))
+_ATAN_EPS = np.float32(np.finfo(np.float64).eps)
+_DEG_TO_RAD = np.float32(np.pi / 180)
+
+
+# error_model="numpy": no zero-division branches, so the pixel loops vectorise. "contract"
+# (fused multiply-add) only where OpenCV's own SIMD code uses it; elsewhere IEEE as written.
+_FAST = {"cache": True, "nogil": True, "fastmath": {"contract"}, "error_model": "numpy"}
+_EXACT = {"cache": True, "nogil": True, "error_model": "numpy"}
+
+
+@njit(**_FAST)
+def _atan_cv(y: np.float32, x: np.float32) -> np.float32:
+    ax = abs(x)
+    ay = abs(y)
+    steep = ax < ay
+    lo = ax if steep else ay
+    hi = ay if steep else ax
+    c = lo / (hi + _ATAN_EPS)
+    cc = c * c
+    a = (((_ATAN_P7 * cc + _ATAN_P5) * cc + _ATAN_P3) * cc + _ATAN_P1) * c
+    a = np.float32(90.0) - a if steep else a
+    a = np.float32(180.0) - a if x < 0 else a
+    a = np.float32(360.0) - a if y < 0 else a
+    return a * _DEG_TO_RAD
+
+
+@njit(**_FAST)
+def _bin(gx: np.float32, gy: np.float32, nb: int, scale: np.float32
+         ) -> tuple[np.int32, np.float64, np.float64]:
+    """Lower bin, its weight and the next bin's weight of one gradient."""
+    mag = np.float32(np.sqrt(gx * gx + gy * gy))
+    pos = _atan_cv(gy, gx) * scale  # float32, as the bins were trained
+    b0 = np.int32(pos)
+    frac = np.float64(pos) - b0
+    m = np.float64(mag)
+    w1 = m * frac
+    return (b0 if b0 < nb else np.int32(0)), m - w1, w1  # b0 == nb: an angle of exactly 2 pi
+
+
+@njit(**_FAST)
+def _row_bins(up: NDArray[np.float32], row: NDArray[np.float32], down: NDArray[np.float32],
+              nb: int, b0s: NDArray[np.int32], w0s: NDArray[np.float64],
+              w1s: NDArray[np.float64]) -> None:
+    """Soft bins of the pixels of ``row`` (``up``/``down``: its neighbour rows)."""
+    w = row.shape[0]
+    scale = np.float32(nb / (2 * np.pi))
+    for x in range(1, w - 1):
+        b0s[x], w0s[x], w1s[x] = _bin(row[x + 1] - row[x - 1], down[x] - up[x], nb, scale)
+    # the reflected border leaves no horizontal gradient in the end columns
+    zero = np.float32(0.0)
+    b0s[0], w0s[0], w1s[0] = _bin(zero, down[0] - up[0], nb, scale)
+    b0s[w - 1], w0s[w - 1], w1s[w - 1] = _bin(zero, down[w - 1] - up[w - 1], nb, scale)
+
+
+@njit(**_FAST)
+def _orientation_cells(frame: NDArray[np.float32], nb: int, k: int) -> NDArray[np.float32]:
+    h, w = frame.shape
+    half_h, half_w = h // 2, w // 2
+    b0s = np.empty(w, np.int32)
+    w0s = np.empty(w, np.float64)
+    w1s = np.empty(w, np.float64)
+    pooled = np.zeros((half_h, half_w * nb), np.float64)  # (row, column * nb + bin)
+    for y in range(2 * half_h):
+        # BORDER_REFLECT_101 rows, as cv2.Sobel
+        _row_bins(frame[y - 1 if y > 0 else 1], frame[y], frame[y + 1 if y < h - 1 else h - 2],
+                  nb, b0s, w0s, w1s)
+        prow = pooled[y >> 1]
+        for x in range(2 * half_w):  # in pixel order, as the reference accumulates
+            b0 = b0s[x]
+            o = (x >> 1) * nb
+            prow[o + b0] += w0s[x]
+            prow[o + (b0 + 1 if b0 + 1 < nb else 0)] += w1s[x]
+    g = half_h - k + 1
+    gw = half_w - k + 1
+    n = gw * nb
+    cell = np.zeros((g, n), np.float32)
+    for i in range(g):  # box sums over whole rows: long, contiguous loops
+        crow = cell[i]
+        for dy in range(k):
+            prow = pooled[i + dy]
+            for dx in range(k):
+                src = prow[dx * nb : dx * nb + n]
+                for t in range(n):
+                    crow[t] += np.float32(src[t])
+    return cell.reshape(g, gw, nb)
 
 
 @njit(cache=True, nogil=True)
@@ -259,7 +439,7 @@ def sample_descriptors(
                    np.float32(spec.clip))
 
 
-@njit(cache=True, nogil=True)
+@njit(**_EXACT)
 def _sample(
     maps: NDArray[np.float32],
     points: NDArray[np.float64],
@@ -268,52 +448,72 @@ def _sample(
     grid: int,
     clip: np.float32,
 ) -> NDArray[np.float32]:
+    out = np.empty((points.shape[0], grid * grid * maps.shape[2]), np.float32)
+    for p in range(points.shape[0]):
+        sample_point(maps, points[p, 0], points[p, 1], first_offset, cell, grid, clip, out[p])
+    return out
+
+
+@njit(**_EXACT)
+def sample_point(
+    maps: NDArray[np.float32],
+    px: float,
+    py: float,
+    first_offset: float,
+    cell: int,
+    grid: int,
+    clip: np.float32,
+    out: NDArray[np.float32],
+) -> None:
+    """One landmark's descriptor at frame pixel ``(px, py)`` into ``out`` (compiled).
+
+    The one implementation of the sampling: :func:`sample_descriptors` (training) and the
+    per-frame cascade kernel (``sdm.run_cascade``) both call it.
+    """
     g = maps.shape[0]
     nb = maps.shape[2]
     step = cell // 2
     span = (grid - 1) * step
     hi = g - 1.001 - span
-    n_pts = points.shape[0]
-    out = np.empty((n_pts, grid * grid * nb), np.float32)
     one = np.float32(1.0)
     eps = np.float32(1e-6)
-    for p in range(n_pts):
-        # landmark -> stride-2 grid coordinate of its first cell; cells sit at whole steps
-        fx64 = (points[p, 0] + first_offset) * 0.5 - (cell / 2 - 0.5) * 0.5
-        fy64 = (points[p, 1] + first_offset) * 0.5 - (cell / 2 - 0.5) * 0.5
-        fx64 = min(max(fx64, 0.0), hi)
-        fy64 = min(max(fy64, 0.0), hi)
-        ix = int(fx64)
-        iy = int(fy64)
-        fx = np.float32(fx64 - ix)
-        fy = np.float32(fy64 - iy)
-        w0 = (one - fx) * (one - fy)
-        w1 = fx * (one - fy)
-        w2 = (one - fx) * fy
-        w3 = fx * fy
-        o = 0
-        for cy in range(grid):
-            for cx in range(grid):
-                yy = iy + cy * step
-                xx = ix + cx * step
-                for b in range(nb):  # the bilinear interpolation of the four nodes
-                    out[p, o] = (maps[yy, xx, b] * w0 + maps[yy, xx + 1, b] * w1
-                                 + maps[yy + 1, xx, b] * w2 + maps[yy + 1, xx + 1, b] * w3)
-                    o += 1
-        # L2 normalise, clip, renormalise (SIFT)
-        ss = np.float32(0.0)
-        for o in range(out.shape[1]):
-            ss += out[p, o] * out[p, o]
-        n = np.float32(np.sqrt(ss)) + eps
-        ss = np.float32(0.0)
-        for o in range(out.shape[1]):
-            v = min(out[p, o] / n, clip)
-            out[p, o] = v
-            ss += v * v
-        n = np.float32(np.sqrt(ss)) + eps
-        for o in range(out.shape[1]):
-            out[p, o] = out[p, o] / n
-    return out
+    n_out = out.shape[0]
+    # landmark -> stride-2 grid coordinate of its first cell; cells sit at whole steps
+    fx64 = (px + first_offset) * 0.5 - (cell / 2 - 0.5) * 0.5
+    fy64 = (py + first_offset) * 0.5 - (cell / 2 - 0.5) * 0.5
+    fx64 = min(max(fx64, 0.0), hi)
+    fy64 = min(max(fy64, 0.0), hi)
+    ix = int(fx64)
+    iy = int(fy64)
+    fx = np.float32(fx64 - ix)
+    fy = np.float32(fy64 - iy)
+    w0 = (one - fx) * (one - fy)
+    w1 = fx * (one - fy)
+    w2 = (one - fx) * fy
+    w3 = fx * fy
+    rows = maps.reshape(g, g * nb)
+    for cy in range(grid):
+        top = rows[iy + cy * step]
+        bottom = rows[iy + cy * step + 1]
+        for cx in range(grid):
+            a = (ix + cx * step) * nb
+            o = (cy * grid + cx) * nb
+            for b in range(nb):  # the bilinear interpolation of the four nodes
+                out[o + b] = (top[a + b] * w0 + top[a + nb + b] * w1
+                              + bottom[a + b] * w2 + bottom[a + nb + b] * w3)
+    # L2 normalise, clip, renormalise (SIFT)
+    ss = np.float32(0.0)
+    for o in range(n_out):
+        ss += out[o] * out[o]
+    n = np.float32(np.sqrt(ss)) + eps
+    ss = np.float32(0.0)
+    for o in range(n_out):
+        v = min(out[o] / n, clip)
+        out[o] = v
+        ss += v * v
+    n = np.float32(np.sqrt(ss)) + eps
+    for o in range(n_out):
+        out[o] = out[o] / n
 
 
 def warm_up(spec: FrameSpec | None = None) -> None:

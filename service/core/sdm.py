@@ -12,16 +12,18 @@ regression does not depend on where the face is, how large or how rolled.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 
 import cv2
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from .face import AU, N_POSE, SU, FaceGeometry
-from .features import FrameSpec, face_frame, orientation_maps, sample_descriptors
+from .features import FrameSpec, face_frame, orientation_maps, sample_descriptors, sample_point
 
 __all__ = [
     "SdmStage",
@@ -32,6 +34,8 @@ __all__ = [
     "extract",
     "fit_ridge",
     "cascade_step",
+    "run_cascade",
+    "run_cascade_reference",
 ]
 
 
@@ -333,6 +337,11 @@ def run_cascade(
 ) -> tuple[NDArray[np.float64], NDArray[np.float32]]:
     """Apply the cascade from ``theta0``.
 
+    The per-frame path: one face frame and one set of orientation maps, then every stage
+    (projection, descriptors, update) in one compiled call. :func:`run_cascade_reference`
+    is the same computation stage by stage through :func:`extract` and
+    :func:`cascade_step`; a test holds them equal.
+
     Returns
     -------
     theta : ndarray of shape (27,), float64
@@ -340,6 +349,29 @@ def run_cascade(
     phi : ndarray of shape (D,), float32
         The last stage's input features, for the fit-quality estimate.
     """
+    if reframe:
+        return run_cascade_reference(grey, lgeom, spec, stages, theta0, reframe=True,
+                                     fixed_su=fixed_su)
+    f, aff = face_frame(grey, spec, theta0[:N_POSE])
+    maps = orientation_maps(f, spec)
+    st = _stacked(stages)
+    return _cascade(maps, aff, np.ascontiguousarray(theta0, dtype=np.float64),
+                    lgeom._flat_mean, lgeom._flat_basis,  # type: ignore[attr-defined]
+                    st.weights_t, st.offsets, spec.cell_offsets_first, spec.cell, spec.grid,
+                    np.float32(spec.clip), *((SU.start, SU.stop) if fixed_su else (0, 0)))
+
+
+def run_cascade_reference(
+    grey: NDArray[np.uint8],
+    lgeom: FaceGeometry,
+    spec: FrameSpec,
+    stages: Sequence[SdmStage],
+    theta0: NDArray[np.float64],
+    *,
+    reframe: bool = False,
+    fixed_su: bool = False,
+) -> tuple[NDArray[np.float64], NDArray[np.float32]]:
+    """:func:`run_cascade` stage by stage in numpy (the reference of the compiled path)."""
     th = theta0.copy()
     frame = None
     phi = np.zeros(0, np.float32)
@@ -349,6 +381,72 @@ def run_cascade(
         if fixed_su:
             n[SU] = 0.0
         th = apply_norm_delta(th, n)
+    return th, phi
+
+
+@dataclass(frozen=True)
+class _Stacked:
+    ids: tuple[int, ...]
+    weights_t: NDArray[np.float32]  # (n_stages, P, D): each stage's weights_t
+    offsets: NDArray[np.float32]  # (n_stages, P)
+
+
+def _stacked(stages: Sequence[SdmStage]) -> _Stacked:
+    """The stages' weights in one contiguous array.
+
+    Built once per cascade and kept on its first stage, like the stages' other cached arrays.
+    """
+    ids = tuple(id(s) for s in stages)
+    got = stages[0].__dict__.get("_stacked")
+    if got is None or got.ids != ids:
+        got = _Stacked(ids, np.ascontiguousarray(np.stack([s.weights_t for s in stages]),
+                                                 dtype=np.float32),
+                       np.ascontiguousarray(np.stack([s.offset for s in stages]),
+                                            dtype=np.float32))
+        for a in (got.weights_t, got.offsets):
+            a.setflags(write=False)
+        stages[0].__dict__["_stacked"] = got
+    return got
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _cascade(maps, aff, theta0, flat_mean, flat_basis, weights_t, offsets, first_offset, cell,
+             grid, clip, frozen_lo, frozen_hi):
+    """All stages from ``theta0`` on given maps; parameters ``frozen_lo:frozen_hi`` stay."""
+    n_stages, n_par, d = weights_t.shape
+    n_pts = flat_mean.shape[0] // 3
+    desc_len = d // n_pts
+    th = theta0.copy()
+    phi = np.empty(d, np.float32)
+    for k in range(n_stages):
+        # the K vertices: mean + basis @ (su, au), then weak perspective and the frame map
+        rx, ry, rz, tx, ty, sc = th[0], th[1], th[2], th[3], th[4], th[5]
+        cx, sx = math.cos(rx), math.sin(rx)
+        cy, sy = math.cos(ry), math.sin(ry)
+        cz, sz = math.cos(rz), math.sin(rz)
+        a00, a10, a20 = cz * cy * sc, (cz * sy * sx - sz * cx) * sc, (cz * sy * cx + sz * sx) * sc
+        a01, a11, a21 = sz * cy * -sc, (sz * sy * sx + cz * cx) * -sc, \
+            (sz * sy * cx - cz * sx) * -sc
+        v = flat_mean + np.dot(flat_basis, th[N_POSE:])  # the K vertices, as lgeom.project
+        for p in range(n_pts):
+            v0, v1, v2 = v[3 * p], v[3 * p + 1], v[3 * p + 2]
+            ix = v0 * a00 + v1 * a10 + v2 * a20 + tx
+            iy = v0 * a01 + v1 * a11 + v2 * a21 + ty
+            fx = ix * aff[0, 0] + iy * aff[0, 1] + aff[0, 2]
+            fy = ix * aff[1, 0] + iy * aff[1, 1] + aff[1, 2]
+            sample_point(maps, fx, fy, first_offset, cell, grid, clip,
+                         phi[p * desc_len:(p + 1) * desc_len])
+        # the update, as cascade_step: weights_t @ phi + offset in float32 (BLAS, as numpy)
+        n = (np.dot(weights_t[k], phi) + offsets[k]).astype(np.float64)
+        for r in range(frozen_lo, frozen_hi):
+            n[r] = 0.0
+        # apply_norm_delta
+        c, sn, s = math.cos(th[2]), math.sin(th[2]), th[5]
+        new = th + n
+        new[3] = th[3] + s * (c * n[3] + sn * n[4])
+        new[4] = th[4] + s * (-sn * n[3] + c * n[4])
+        new[5] = s * math.exp(n[5])
+        th = new
     return th, phi
 
 
