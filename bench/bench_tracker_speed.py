@@ -2,17 +2,21 @@
 
 Every frame of the clip (resized to 640x480, as the paper's Table 1 rows in
 ``eval_tracker.py``) is encoded as JPEG q85 once. Each repeat then walks the frames and, per
-frame and in the same loop (so the shared machine's load hits both alike), times
+frame and in the same loop (so the shared machine's load hits both alike), in pipeline order:
 
-- ``cv2.imdecode`` to BGR (the Table 1 denominator) and straight to grey (what the service
-  does while it follows a face), and at half size (``IMREAD_REDUCED_GRAYSCALE_2``, libjpeg's
-  DCT scaling, for reference);
-- ``Tracker.track`` of the BGR frame (Table 1's input) and, in a second tracker, of the grey
-  decode (the service's input).
+- decodes it to BGR with ``cv2.imdecode`` (timed: the Table 1 denominator) and tracks that
+  decoded image (timed: Table 1's BGR input);
+- decodes it straight to grey (timed: what the service does while it follows a face) and
+  tracks that in a second tracker (timed: the service's input);
+- decodes it at half size (``IMREAD_REDUCED_GRAYSCALE_2``, libjpeg's DCT scaling; timed for
+  reference only);
+- with ``--cold``, also tracks the frame from the pre-decoded list (not in cache: what
+  ``eval_tracker.py --sections table1`` timed before).
 
-Frames count once the tracker reports ``tracking`` (the first 5 such frames skipped). A
+Frames count once the trackers report ``tracking`` (the first 5 such frames skipped). A
 repeat prints the medians and the ratios of medians; the summary is the median over
-repeats. ``--profile`` adds the per-stage cost of the per-frame path on the tracked poses.
+repeats. ``--profile`` adds the per-stage cost of the per-frame path on the tracked poses
+(each step timed alone, so warmer than in the pipeline).
 
 Run on one core (``cv2.setNumThreads(1)`` and one BLAS thread are set here)::
 
@@ -52,40 +56,48 @@ def _ns(fn) -> int:
     return time.perf_counter_ns() - t
 
 
-def one_repeat(model, frames, jpgs) -> dict[str, float]:
+def one_repeat(model, frames, jpgs, cold: bool = False) -> dict[str, float]:
     """Decode and track every frame once; medians in microseconds and their ratios."""
-    tr_bgr = Tracker(model, TrackerOptions())
-    tr_grey = Tracker(model, TrackerOptions())
-    cols: dict[str, list[int]] = {k: [] for k in
-                                  ("decode_bgr", "decode_grey", "decode_grey_half",
-                                   "track_bgr", "track_grey")}
+    tr_bgr, tr_grey, tr_cold = (Tracker(model, TrackerOptions()) for _ in range(3))
+    keys = ["decode_bgr", "decode_grey", "decode_grey_half", "track_bgr", "track_grey"]
+    if cold:
+        keys.append("track_bgr_cold")
+    cols: dict[str, list[int]] = {k: [] for k in keys}
     n_good = 0
     for k, (f, j) in enumerate(zip(frames, jpgs, strict=True)):
-        t_bgr = _ns(lambda j=j: cv2.imdecode(j, cv2.IMREAD_COLOR))
         t0 = time.perf_counter_ns()
+        bgr = cv2.imdecode(j, cv2.IMREAD_COLOR)
+        t1 = time.perf_counter_ns()
+        r1 = tr_bgr.track(bgr, k * 40)
+        t2 = time.perf_counter_ns()
         grey = cv2.imdecode(j, cv2.IMREAD_GRAYSCALE)
-        t_grey = time.perf_counter_ns() - t0
-        t_half = _ns(lambda j=j: cv2.imdecode(j, cv2.IMREAD_REDUCED_GRAYSCALE_2))
-        t0 = time.perf_counter_ns()
-        r1 = tr_bgr.track(f, k * 40)
-        t_tb = time.perf_counter_ns() - t0
-        t0 = time.perf_counter_ns()
+        t3 = time.perf_counter_ns()
         r2 = tr_grey.track(grey, k * 40)
-        t_tg = time.perf_counter_ns() - t0
-        if str(r1.status) != "tracking" or str(r2.status) != "tracking":
+        t4 = time.perf_counter_ns()
+        t_half = _ns(lambda j=j: cv2.imdecode(j, cv2.IMREAD_REDUCED_GRAYSCALE_2))
+        row = {"decode_bgr": t1 - t0, "track_bgr": t2 - t1, "decode_grey": t3 - t2,
+               "track_grey": t4 - t3, "decode_grey_half": t_half}
+        ok = str(r1.status) == "tracking" and str(r2.status) == "tracking"
+        if cold:
+            t0 = time.perf_counter_ns()
+            r3 = tr_cold.track(f, k * 40)
+            row["track_bgr_cold"] = time.perf_counter_ns() - t0
+            ok = ok and str(r3.status) == "tracking"
+        if not ok:
             continue
         n_good += 1
         if n_good <= SKIP:
             continue
-        for key, v in (("decode_bgr", t_bgr), ("decode_grey", t_grey),
-                       ("decode_grey_half", t_half), ("track_bgr", t_tb),
-                       ("track_grey", t_tg)):
+        for key, v in row.items():
             cols[key].append(v)
     med = {k: float(np.median(v)) / 1e3 for k, v in cols.items()}
     med["frames"] = len(cols["track_bgr"])
     med["ratio_bgr"] = med["track_bgr"] / med["decode_bgr"]
     med["ratio_grey_to_bgr_decode"] = med["track_grey"] / med["decode_bgr"]
     med["ratio_grey"] = med["track_grey"] / med["decode_grey"]
+    med["per_frame_grey"] = med["decode_grey"] + med["track_grey"]
+    if cold:
+        med["ratio_cold"] = med["track_bgr_cold"] / med["decode_bgr"]
     return med
 
 
@@ -149,6 +161,8 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--cold", action="store_true",
+                    help="also track the pre-decoded frames (eval_tracker's Table 1 loop)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     model = ensure_model()
@@ -161,22 +175,27 @@ def main() -> int:
           f"load {os.getloadavg()[0]:.2f}")
     one_repeat(model, frames[:40], jpgs[:40])  # warm caches and kernels
     rows = []
-    print("| repeat | frames | decode BGR us | decode grey us | decode grey 1/2 us | "
-          "track BGR us | track grey us | track BGR / decode BGR | "
-          "track grey / decode BGR | track grey / decode grey | load |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    cold = " track BGR cold us | cold / decode BGR |" if args.cold else ""
+    print("| repeat | frames | decode BGR us | track BGR us | decode grey us | track grey us | "
+          "decode grey 1/2 us | track BGR / decode BGR | track grey / decode BGR | "
+          f"track grey / decode grey | decode + track grey us |{cold} load |")
+    print("|---" * (13 if args.cold else 11) + "|")
     for i in range(args.repeats):
-        r = one_repeat(model, frames, jpgs)
+        r = one_repeat(model, frames, jpgs, args.cold)
         rows.append(r)
-        print(f"| {i + 1} | {r['frames']} | {r['decode_bgr']:.0f} | {r['decode_grey']:.0f} | "
-              f"{r['decode_grey_half']:.0f} | {r['track_bgr']:.0f} | {r['track_grey']:.0f} | "
+        extra = (f" {r['track_bgr_cold']:.0f} | {r['ratio_cold']:.3f} |" if args.cold else "")
+        print(f"| {i + 1} | {r['frames']} | {r['decode_bgr']:.0f} | {r['track_bgr']:.0f} | "
+              f"{r['decode_grey']:.0f} | {r['track_grey']:.0f} | {r['decode_grey_half']:.0f} | "
               f"{r['ratio_bgr']:.3f} | {r['ratio_grey_to_bgr_decode']:.3f} | "
-              f"{r['ratio_grey']:.3f} | {os.getloadavg()[0]:.2f} |", flush=True)
+              f"{r['ratio_grey']:.3f} | {r['per_frame_grey']:.0f} |{extra} "
+              f"{os.getloadavg()[0]:.2f} |", flush=True)
     med = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
+    extra = (f" {med['track_bgr_cold']:.0f} | {med['ratio_cold']:.3f} |" if args.cold else "")
     print(f"| **median** | {med['frames']:.0f} | {med['decode_bgr']:.0f} | "
-          f"{med['decode_grey']:.0f} | {med['decode_grey_half']:.0f} | {med['track_bgr']:.0f} | "
-          f"{med['track_grey']:.0f} | **{med['ratio_bgr']:.3f}** | "
-          f"{med['ratio_grey_to_bgr_decode']:.3f} | **{med['ratio_grey']:.3f}** | |")
+          f"{med['track_bgr']:.0f} | {med['decode_grey']:.0f} | {med['track_grey']:.0f} | "
+          f"{med['decode_grey_half']:.0f} | **{med['ratio_bgr']:.3f}** | "
+          f"{med['ratio_grey_to_bgr_decode']:.3f} | **{med['ratio_grey']:.3f}** | "
+          f"{med['per_frame_grey']:.0f} |{extra} |")
     if args.profile:
         print("\n| step (median us per call) | us |\n|---|---|")
         for k, v in profile(model, frames, jpgs).items():

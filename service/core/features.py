@@ -14,6 +14,7 @@ L2-normalised, clipped, renormalised).
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 from dataclasses import dataclass
@@ -167,17 +168,21 @@ def face_frame(
         rh, rw = (rh + 1) // 2, (rw + 1) // 2
         n += 1
     f = 0.5**n
-    lin = _frame_linear(spec, rz, k)
-    centre = np.array([spec.size / 2.0, spec.size / 2.0 + spec.centre_y * spec.ref_scale])
-    # the frame's corners in image pixels, then what each level must hold: the bilinear
-    # warp reads floor(u) .. floor(u) + 1 (plus one for its fixed-point rounding); a level
-    # pixel i reads pixels 2i - 2 .. 2i + 2 of the level below
+    # the frame's footprint in the square's level-n pixels: frame pixel q comes from image
+    # point (tx, ty) + R(-rz) (q - centre) / k; the bilinear warp reads floor(u) ..
+    # floor(u) + 1 (one more for its fixed-point rounding), a level's pixel i reads pixels
+    # 2i - 2 .. 2i + 2 of the level below
+    c, sn = math.cos(rz) / k, math.sin(rz) / k
+    cx, cy = spec.size / 2.0, spec.size / 2.0 + spec.centre_y * spec.ref_scale
     s1 = spec.size - 1.0
-    corners = (lin.T / (k * k)) @ (_CORNERS * s1 - centre[:, None])  # lin is k x a rotation
-    lo = (corners.min(axis=1) + (tx, ty) - (x0, y0)) * f
-    hi = (corners.max(axis=1) + (tx, ty) - (x0, y0)) * f
-    lo_x, lo_y = int(np.floor(lo[0])) - 2, int(np.floor(lo[1])) - 2
-    hi_x, hi_y = int(np.floor(hi[0])) + 3, int(np.floor(hi[1])) + 3
+    us, vs = [], []
+    for qx, qy in ((-cx, -cy), (s1 - cx, -cy), (-cx, s1 - cy), (s1 - cx, s1 - cy)):
+        us.append(c * qx + sn * qy)
+        vs.append(-sn * qx + c * qy)
+    lo_x = math.floor((min(us) + tx - x0) * f) - 2
+    lo_y = math.floor((min(vs) + ty - y0) * f) - 2
+    hi_x = math.floor((max(us) + tx - x0) * f) + 3
+    hi_y = math.floor((max(vs) + ty - y0) * f) + 3
     for _ in range(n):
         lo_x, lo_y, hi_x, hi_y = 2 * lo_x - 2, 2 * lo_y - 2, 2 * hi_x + 2, 2 * hi_y + 2
     step = 1 << n  # keep the square's decimation phase
@@ -194,6 +199,8 @@ def face_frame(
     for _ in range(n):
         roi = cv2.pyrDown(roi)
     # image -> roi (level n): p' = f (p - o);  frame = (lin / f) p' + t
+    lin = _frame_linear(spec, rz, k)
+    centre = np.array([spec.size / 2.0, spec.size / 2.0 + spec.centre_y * spec.ref_scale])
     o = np.array([x0, y0], dtype=np.float64)
     a_roi = np.empty((2, 3))
     a_roi[:, :2] = lin / f
@@ -246,9 +253,6 @@ def face_frame_reference(
     a_full[:, :2] = lin
     a_full[:, 2] = centre - lin @ np.array([tx, ty])
     return frame.astype(np.float32), a_full
-
-
-_CORNERS = np.array([[0.0, 1.0, 0.0, 1.0], [0.0, 0.0, 1.0, 1.0]])
 
 
 def _frame_linear(spec: FrameSpec, rz: float, k: float) -> NDArray[np.float64]:
@@ -354,30 +358,35 @@ def _row_bins(up: NDArray[np.float32], row: NDArray[np.float32], down: NDArray[n
 def _orientation_cells(frame: NDArray[np.float32], nb: int, k: int) -> NDArray[np.float32]:
     h, w = frame.shape
     half_h, half_w = h // 2, w // 2
-    b0s = np.empty(w, np.int32)
-    w0s = np.empty(w, np.float64)
-    w1s = np.empty(w, np.float64)
-    pooled = np.zeros((half_h, half_w * nb), np.float64)  # (row, column * nb + bin)
-    for y in range(2 * half_h):
-        # BORDER_REFLECT_101 rows, as cv2.Sobel
-        _row_bins(frame[y - 1 if y > 0 else 1], frame[y], frame[y + 1 if y < h - 1 else h - 2],
-                  nb, b0s, w0s, w1s)
-        prow = pooled[y >> 1]
-        for x in range(2 * half_w):  # in pixel order, as the reference accumulates
-            b0 = b0s[x]
-            o = (x >> 1) * nb
-            prow[o + b0] += w0s[x]
-            prow[o + (b0 + 1 if b0 + 1 < nb else 0)] += w1s[x]
     g = half_h - k + 1
     gw = half_w - k + 1
     n = gw * nb
+    b0s = np.empty(w, np.int32)
+    w0s = np.empty(w, np.float64)
+    w1s = np.empty(w, np.float64)
+    # the last k rows of 2x2 sums, (row % k, column * nb + bin), float64 as the reference
+    pooled = np.empty((k, half_w * nb), np.float64)
     cell = np.zeros((g, n), np.float32)
-    for i in range(g):  # box sums over whole rows: long, contiguous loops
-        crow = cell[i]
+    for yy in range(half_h):
+        prow = pooled[yy % k]
+        prow[:] = 0.0
+        for y in range(2 * yy, 2 * yy + 2):
+            # BORDER_REFLECT_101 rows, as cv2.Sobel
+            _row_bins(frame[y - 1 if y > 0 else 1], frame[y],
+                      frame[y + 1 if y < h - 1 else h - 2], nb, b0s, w0s, w1s)
+            for x in range(2 * half_w):  # in pixel order, as the reference accumulates
+                b0 = b0s[x]
+                o = (x >> 1) * nb
+                prow[o + b0] += w0s[x]
+                prow[o + (b0 + 1 if b0 + 1 < nb else 0)] += w1s[x]
+        i = yy - k + 1
+        if i < 0:
+            continue
+        crow = cell[i]  # box sums over whole rows: long, contiguous loops
         for dy in range(k):
-            prow = pooled[i + dy]
+            src_row = pooled[(i + dy) % k]
             for dx in range(k):
-                src = prow[dx * nb : dx * nb + n]
+                src = src_row[dx * nb : dx * nb + n]
                 for t in range(n):
                     crow[t] += np.float32(src[t])
     return cell.reshape(g, gw, nb)
@@ -450,25 +459,26 @@ def _sample(
 ) -> NDArray[np.float32]:
     out = np.empty((points.shape[0], grid * grid * maps.shape[2]), np.float32)
     for p in range(points.shape[0]):
-        sample_point(maps, points[p, 0], points[p, 1], first_offset, cell, grid, clip, out[p])
+        interpolate_point(maps, points[p, 0], points[p, 1], first_offset, cell, grid, out[p])
+    normalise_rows(out, clip)
     return out
 
 
 @njit(**_EXACT)
-def sample_point(
+def interpolate_point(
     maps: NDArray[np.float32],
     px: float,
     py: float,
     first_offset: float,
     cell: int,
     grid: int,
-    clip: np.float32,
     out: NDArray[np.float32],
 ) -> None:
-    """One landmark's descriptor at frame pixel ``(px, py)`` into ``out`` (compiled).
+    """One landmark's raw descriptor at frame pixel ``(px, py)`` into ``out`` (compiled).
 
-    The one implementation of the sampling: :func:`sample_descriptors` (training) and the
-    per-frame cascade kernel (``sdm.run_cascade``) both call it.
+    With :func:`normalise_rows`, the one implementation of the sampling:
+    :func:`sample_descriptors` (training) and the per-frame cascade kernel
+    (``sdm.run_cascade``) both call them.
     """
     g = maps.shape[0]
     nb = maps.shape[2]
@@ -476,8 +486,6 @@ def sample_point(
     span = (grid - 1) * step
     hi = g - 1.001 - span
     one = np.float32(1.0)
-    eps = np.float32(1e-6)
-    n_out = out.shape[0]
     # landmark -> stride-2 grid coordinate of its first cell; cells sit at whole steps
     fx64 = (px + first_offset) * 0.5 - (cell / 2 - 0.5) * 0.5
     fy64 = (py + first_offset) * 0.5 - (cell / 2 - 0.5) * 0.5
@@ -498,22 +506,43 @@ def sample_point(
         for cx in range(grid):
             a = (ix + cx * step) * nb
             o = (cy * grid + cx) * nb
-            for b in range(nb):  # the bilinear interpolation of the four nodes
-                out[o + b] = (top[a + b] * w0 + top[a + nb + b] * w1
-                              + bottom[a + b] * w2 + bottom[a + nb + b] * w3)
-    # L2 normalise, clip, renormalise (SIFT)
-    ss = np.float32(0.0)
-    for o in range(n_out):
-        ss += out[o] * out[o]
-    n = np.float32(np.sqrt(ss)) + eps
-    ss = np.float32(0.0)
-    for o in range(n_out):
-        v = min(out[o] / n, clip)
-        out[o] = v
-        ss += v * v
-    n = np.float32(np.sqrt(ss)) + eps
-    for o in range(n_out):
-        out[o] = out[o] / n
+            if nb == 8:  # the default: a fixed count the compiler turns into one vector op
+                for b in range(8):
+                    out[o + b] = (top[a + b] * w0 + top[a + 8 + b] * w1
+                                  + bottom[a + b] * w2 + bottom[a + 8 + b] * w3)
+            else:
+                for b in range(nb):  # the bilinear interpolation of the four nodes
+                    out[o + b] = (top[a + b] * w0 + top[a + nb + b] * w1
+                                  + bottom[a + b] * w2 + bottom[a + nb + b] * w3)
+
+
+@njit(**_EXACT)
+def normalise_rows(desc: NDArray[np.float32], clip: np.float32) -> None:
+    """SIFT normalisation of each row in place: L2-normalise, clip, renormalise.
+
+    Every row's sum of squares runs in element order (float32), as one row at a time would;
+    the rows are only interleaved so that their additions overlap, and the divisions run
+    row by row (vectorised).
+    """
+    n_rows, n = desc.shape
+    eps = np.float32(1e-6)
+    norm = np.empty(n_rows, np.float32)
+    for rep in range(2):
+        ss = np.zeros(n_rows, np.float32)
+        for o in range(n):
+            for p in range(n_rows):
+                ss[p] += desc[p, o] * desc[p, o]
+        for p in range(n_rows):
+            norm[p] = np.float32(np.sqrt(ss[p])) + eps
+        for p in range(n_rows):
+            row = desc[p]
+            d = norm[p]
+            if rep == 0:
+                for o in range(n):
+                    row[o] = min(row[o] / d, clip)
+            else:
+                for o in range(n):
+                    row[o] = row[o] / d
 
 
 def warm_up(spec: FrameSpec | None = None) -> None:

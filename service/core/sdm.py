@@ -23,7 +23,14 @@ from numba import njit
 from numpy.typing import NDArray
 
 from .face import AU, N_POSE, SU, FaceGeometry
-from .features import FrameSpec, face_frame, orientation_maps, sample_descriptors, sample_point
+from .features import (
+    FrameSpec,
+    face_frame,
+    interpolate_point,
+    normalise_rows,
+    orientation_maps,
+    sample_descriptors,
+)
 
 __all__ = [
     "SdmStage",
@@ -417,7 +424,8 @@ def _cascade(maps, aff, theta0, flat_mean, flat_basis, weights_t, offsets, first
     n_pts = flat_mean.shape[0] // 3
     desc_len = d // n_pts
     th = theta0.copy()
-    phi = np.empty(d, np.float32)
+    desc = np.empty((n_pts, desc_len), np.float32)
+    phi = desc.reshape(d)  # the same memory, one row per landmark
     for k in range(n_stages):
         # the K vertices: mean + basis @ (su, au), then weak perspective and the frame map
         rx, ry, rz, tx, ty, sc = th[0], th[1], th[2], th[3], th[4], th[5]
@@ -434,8 +442,8 @@ def _cascade(maps, aff, theta0, flat_mean, flat_basis, weights_t, offsets, first
             iy = v0 * a01 + v1 * a11 + v2 * a21 + ty
             fx = ix * aff[0, 0] + iy * aff[0, 1] + aff[0, 2]
             fy = ix * aff[1, 0] + iy * aff[1, 1] + aff[1, 2]
-            sample_point(maps, fx, fy, first_offset, cell, grid, clip,
-                         phi[p * desc_len:(p + 1) * desc_len])
+            interpolate_point(maps, fx, fy, first_offset, cell, grid, desc[p])
+        normalise_rows(desc, clip)
         # the update, as cascade_step: weights_t @ phi + offset in float32 (BLAS, as numpy)
         n = (np.dot(weights_t[k], phi) + offsets[k]).astype(np.float64)
         for r in range(frozen_lo, frozen_hi):

@@ -10,6 +10,7 @@ every frame, so small biases cannot pile up (see docs/tracker.md).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -445,7 +446,8 @@ class Tracker:
     def _plausible(self, th: NDArray[np.float64], shape: tuple[int, ...]) -> bool:
         h, w = shape[:2]
         s = th[5]
-        if not np.all(np.isfinite(th)) or s < self.options.min_scale_px or s > 2 * max(h, w):
+        if not math.isfinite(float(th.sum())) or s < self.options.min_scale_px \
+                or s > 2 * max(h, w):  # the sum is finite only if every element is
             return False
         if abs(th[0]) > 1.0 or abs(th[1]) > 1.2:
             return False
@@ -471,11 +473,15 @@ class Tracker:
 
     def _result(self, status: TrackStatus, ts: int, th: NDArray[np.float64], err: float,
                 n_iters: int, ms: float) -> TrackResult:
-        g = self.model.geom
-        verts = g.vertices(th[SU], th[AU])
-        pts = project_points(verts, th[:N_POSE])
+        verts = self.model.geom.vertices(th[SU], th[AU])
         head = self.model.heads.get("ibug68")
-        lms = head.points(g, th) if head is not None else np.zeros((0, 2))
+        if head is None:
+            pts, lms = project_points(verts, th[:N_POSE]), np.zeros((0, 2))
+        else:  # the read-out points are anchor vertices plus offsets: one projection for all
+            n = len(verts)
+            both = project_points(np.concatenate([verts, verts[head.anchors] + head.offsets]),
+                                  th[:N_POSE])
+            pts, lms = both[:n], both[n:]
         return TrackResult(status=status, timestamp_ms=ts, pose=Pose.from_array(th[:N_POSE]),
                            action_units=th[AU] - self._au0, shape_units=th[SU].copy(),
                            points=pts,
