@@ -119,3 +119,20 @@ def test_compiled_cascade_equals_the_stage_by_stage_reference(model, clip_frames
                 np.testing.assert_array_equal(a[SU], th0[SU])
             checked += 1
     assert checked >= 40
+
+
+def test_result_read_out_equals_the_geometry_and_markup_head(model, clip_frames):
+    from service.core.face import N_POSE, project_points
+
+    tr = Tracker(model)
+    head = model.heads["ibug68"]
+    for k, img in enumerate(clip_frames[:10]):
+        r = tr.track(img, k * 40)
+        if not r.has_face:
+            continue
+        th = tr._theta
+        verts = model.geom.vertices(th[SU], th[AU])
+        np.testing.assert_allclose(r.vertices, verts, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(r.points, project_points(verts, th[:N_POSE]), rtol=0,
+                                   atol=1e-9)
+        np.testing.assert_allclose(r.landmarks, head.points(model.geom, th), rtol=0, atol=1e-9)
