@@ -31,18 +31,21 @@ from fastapi.responses import JSONResponse, Response, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from starlette.websockets import WebSocketDisconnect
 
-from service.session import SessionFrame, SessionOptions
+from service.session import SessionOptions
 
 from .compute import (
     ComputeLost,
     Frame,
     ProcessHost,
+    ReplyOptions,
+    Served,
     SessionHandle,
     ThreadHost,
     UploadHandle,
 )
-from .frames import FrameError, FrameSpec, check_payload
+from .frames import FrameError, FrameSpec, check_payload, image_size
 from .metrics import CONTENT_TYPE_LATEST, Metrics
+from .origins import OriginGuard
 from .protocol import (
     PROTOCOL_VERSION,
     CalibrationReply,
@@ -54,16 +57,16 @@ from .protocol import (
     FbaOptions,
     FrameEncoding,
     FrameFlag,
-    FrameReply,
     Hello,
     Mode,
     Ready,
-    ResumeState,
     UploadDone,
     UploadProgress,
     unpack_frame,
 )
+from .rooms import Publication, PublisherInfo, RoomHub, serve_watcher
 from .settings import WebSettings, compute_processes, settings_from_env
+from .webclient import add_web_client
 
 __all__ = ["create_app", "app_factory", "load_service_model"]
 
@@ -102,6 +105,16 @@ class _Gate:
         self.n_open -= 1
 
 
+def _process_host(settings: WebSettings, n_compute: int) -> ProcessHost:
+    return ProcessHost(
+        settings.model_path,
+        n_compute,
+        n_detect=settings.detect_processes,
+        detect_nice=settings.detect_nice,
+        heavy_pixels=settings.heavy_pixels,
+    )
+
+
 def create_app(settings: WebSettings | None = None, *, model: Any = None) -> FastAPI:
     """Build the service.
 
@@ -133,7 +146,7 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
             # process needs none, unless the file is missing and must be built first.
             if model is None and not _model_file(settings).exists():
                 await loop.run_in_executor(pool, load_service_model, settings)
-            host = ProcessHost(settings.model_path, n_compute)
+            host = _process_host(settings, n_compute)
             try:
                 await host.start()
             except ComputeLost:
@@ -143,19 +156,28 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
                 # an outdated default model: rebuilt here once, then loaded by the children
                 log.warning("compute processes could not load the model; rebuilding it")
                 await loop.run_in_executor(pool, load_service_model, settings)
-                host = ProcessHost(settings.model_path, n_compute)
+                host = _process_host(settings, n_compute)
                 await host.start()
         else:
             loaded = model
             if loaded is None:
                 loaded = await loop.run_in_executor(pool, load_service_model, settings)
             host = ThreadHost(loaded, pool)
+        relay = None
+        if settings.rooms_redis_url:
+            from .relay import RedisRelay
+
+            relay = RedisRelay(settings.rooms_redis_url, app.state.rooms, settings, metrics)
+            await relay.start()
+            app.state.rooms.relay = relay
         app.state.ready = True
         app.state.host = host
         try:
             yield
         finally:
             app.state.ready = False
+            if relay is not None:
+                await relay.stop()
             host.shutdown()
             pool.shutdown(wait=True, cancel_futures=True)
 
@@ -165,11 +187,16 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
         summary="CANDIDE-3 face tracking with MPEG-4 FBA output",
         description="WebSocket protocol: see docs/protocol.md (`/v1/track`).",
         lifespan=lifespan,
+        docs_url=None,  # served by add_web_client with local assets (no CDN)
+        redoc_url=None,
     )
+    add_web_client(app)
     app.state.settings = settings
     app.state.metrics = metrics
     app.state.gate = _Gate(settings.max_sessions)
+    app.state.rooms = RoomHub(settings.max_watcher_queue)
     app.state.ready = False
+    app.add_middleware(OriginGuard, allowed=settings.allowed_origins)
 
     @app.get("/healthz", tags=["health"])
     async def healthz() -> dict[str, str]:
@@ -193,6 +220,11 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
     async def track_ws(ws: WebSocket) -> None:
         await ws.accept()
         await _Connection(ws, app).run()
+
+    @app.websocket("/v1/rooms/{room}")
+    async def room_ws(ws: WebSocket, room: str) -> None:
+        await ws.accept()
+        await serve_watcher(ws, room, app.state.rooms, settings, metrics)
 
     @app.post(
         "/v1/track/file",
@@ -252,6 +284,10 @@ class _Connection:
         self.metrics: Metrics = app.state.metrics
         self.gate: _Gate = app.state.gate
         self.host: ThreadHost | ProcessHost = app.state.host
+        self.rooms: RoomHub = app.state.rooms
+        self.pub: Publication | None = None  # the room this session publishes to
+        self.room_claim: str | None = None
+        self.room_splice_first = False  # a resumed stream's first chunk has no stuffing byte
         self.send_lock = asyncio.Lock()
         self.session: SessionHandle | None = None
         self.hello: Hello | None = None
@@ -313,6 +349,10 @@ class _Connection:
             log.exception("session %s failed", self.session_id)
             await self._close(CloseCode.INTERNAL_ERROR, "internal error")
         finally:
+            if self.pub is not None:
+                self.pub.leave()  # watchers get the end chunk and close 1000
+            elif self.room_claim is not None:
+                self.rooms.release(self.room_claim, self.session_id)
             if self.session is not None:
                 with contextlib.suppress(Exception):
                     await asyncio.shield(self.session.close())
@@ -321,6 +361,13 @@ class _Connection:
 
     async def _serve(self) -> None:
         hello = await self._receive_hello()
+        self.session_id = hello.resume.session_id if hello.resume is not None else uuid.uuid4().hex
+        if hello.room is not None:
+            if not await self.rooms.claim(hello.room, self.session_id):
+                await self._refuse(
+                    CloseCode.ROOM_BUSY, f"room {hello.room} already has a publisher", "room_busy"
+                )
+            self.room_claim = hello.room
         if not self.gate.try_enter():
             self.metrics.sessions_refused.labels(reason="busy").inc()
             raise _Closed(CloseCode.TRY_AGAIN_LATER, f"server has {self.gate.limit} sessions")
@@ -398,15 +445,16 @@ class _Connection:
             hello.frame.encoding, hello.frame.width, hello.frame.height, self.settings.max_pixels
         )
         options = session_options(hello.fps, hello.fba, hello.calibration)
-        self.session = await self.host.open(uuid.uuid4().hex, options)
+        o = hello.outputs
+        reply = ReplyOptions(json_params=o.json_params, points=o.points, fap=o.fap, fba=o.fba)
+        self.session = await self.host.open(uuid.uuid4().hex, options, self.spec, reply)
         header = b""
         if hello.resume is not None:
             r = hello.resume
-            self.session_id = r.session_id
             self.n_frames, self.n_dropped, self.last_seq = r.n_frames, r.n_dropped, r.last_seq
-            await self.session.resume()  # no header; the first chunk continues the client's file
+            # no header; the first chunk continues the client's file and its stream clock
+            await self.session.resume(r.fba_t0_ms, r.fba_next_pts_ms)
         else:
-            self.session_id = uuid.uuid4().hex
             header = await self.session.header()
         self.calibration = dict(hello.calibration) if hello.calibration else None
         fba = header if hello.outputs.fba else b""
@@ -422,6 +470,12 @@ class _Connection:
             idle_timeout_s=self.settings.idle_timeout_s,
         )
         await self._send(ready.model_dump_json(), fba)
+        if hello.room is not None:
+            fps = max(1, round(hello.fps * 16)) / 16  # what the stream codes
+            info = PublisherInfo(hello.room, self.session_id, fps, await self.session.fapu())
+            self.pub = self.rooms.publish(info)
+            self.room_claim = None
+            self.room_splice_first = hello.resume is not None
 
     async def _stream(self, hello: Hello) -> None:
         worker = asyncio.create_task(self._process_loop(hello))
@@ -513,7 +567,7 @@ class _Connection:
                 )
                 continue
             try:
-                check_payload(self.spec, payload)
+                width, height = check_payload(self.spec, payload)
             except FrameError as exc:
                 await self._error(exc.code, str(exc), seq)
                 continue
@@ -521,7 +575,7 @@ class _Connection:
             if self.pending_reset:
                 flags |= FrameFlag.RESET
                 self.pending_reset = False
-            frame = Frame(seq, flags, ts, bytes(payload), t_recv)
+            frame = Frame(seq, flags, ts, bytes(payload), t_recv, width * height)
             if hello.mode is Mode.LOSSLESS:
                 await self._put(frame, worker)
             else:
@@ -548,7 +602,9 @@ class _Connection:
     async def _process_loop(self, hello: Hello) -> None:
         period = 1.0 / self.settings.max_fps if self.settings.max_fps > 0 else 0.0
         next_start = 0.0
-        mode = str(hello.mode)
+        m = self.metrics
+        frames_metric = m.frames.labels(mode=str(hello.mode))
+        want_fba = hello.outputs.fba
         while True:
             if period:  # the per-session frame-rate limit: live drops, lossless slows down
                 wait = next_start - time.perf_counter()
@@ -558,60 +614,76 @@ class _Connection:
             if frame is None:
                 return
             next_start = time.perf_counter() + period
-            assert self.session is not None and self.spec is not None
+            assert self.session is not None
+            pub = self.pub
+            if pub is not None:
+                if pub.take_intra_request():  # a watcher joined: start it at an intra frame
+                    frame.flags |= FrameFlag.INTRA
+                frame.snapshot = pub.needs_snapshot
             try:
-                out = await self.session.track(self.spec, frame, hello.outputs.points)
+                out = await self.session.track(frame)
             except FrameError as exc:
                 await self._error(exc.code, str(exc), frame.seq)
                 continue
             self.n_frames += 1
             self.last_seq = frame.seq
             self.last_ts_done = frame.timestamp_ms
-            m = self.metrics
-            m.frames.labels(mode=mode).inc()
+            frames_metric.inc()
             m.track_time.observe(out.track_ms / 1000.0)
             if out.reinit:
                 m.reinits.inc()
             latency_ms = (time.perf_counter() - frame.t_recv) * 1000.0
             m.latency.observe(latency_ms / 1000.0)
-            reply = self._reply(hello, frame, out.frame, latency_ms)
-            fba = out.frame.chunk if hello.outputs.fba else b""
-            await self._send(reply, fba)
-            cal = out.calibration
-            if cal is not None and cal != self.calibration:
-                self.calibration = cal
-                await self._send(CalibrationReply(calibration=cal).model_dump_json())
+            reply = self._reply(out, latency_ms)
+            await self._send(reply, out.chunk if want_fba else b"")
+            if pub is not None:
+                self._publish(pub, frame, out)
+            if out.calibration is not None:
+                self.calibration = out.calibration
+                await self._send(CalibrationReply(calibration=out.calibration).model_dump_json())
 
-    def _reply(self, hello: Hello, frame: Frame, sf: SessionFrame, latency_ms: float) -> str:
-        r = sf.result
-        o = hello.outputs
-        d = r.to_json(with_points=o.points) if (o.json_params or o.points) else {}
-        reply = FrameReply(
-            seq=frame.seq,
-            timestamp_ms=frame.timestamp_ms,
-            status=str(r.status),
-            pose=d.get("pose") if o.json_params else None,  # type: ignore[arg-type]
-            action_units=d.get("action_units") if o.json_params else None,  # type: ignore[arg-type]
-            faps={str(k): v for k, v in sf.faps.items()} if (o.json_params or o.fap) else None,
-            error=d.get("error") if o.json_params else None,  # type: ignore[arg-type]
-            n_iters=r.n_iters if o.json_params else None,
-            converged=r.converged if o.json_params else None,
-            points=d.get("points") if o.points else None,  # type: ignore[arg-type]
-            track_ms=round(sf.track_ms, 3),
-            latency_ms=round(latency_ms, 3),
-            n_dropped=self.n_dropped,
-            fba_bytes=len(sf.chunk) if o.fba else 0,
-            fba_tail=sf.tail.hex() if o.fba else "",
-            intra=sf.intra,
-            resume=ResumeState(
-                session_id=self.session_id,
-                n_frames=self.n_frames,
-                n_dropped=self.n_dropped,
-                last_seq=self.last_seq,
-                last_timestamp_ms=self.last_ts_done,
-            ),
+    def _publish(self, pub: Publication, frame: Frame, out: Served) -> None:
+        """Hand one frame to the room (never waits; see service.web.rooms)."""
+        chunk = out.chunk
+        if self.room_splice_first:  # the room splices at byte 1 of an intra chunk
+            chunk = b"\x7f" + chunk
+            self.room_splice_first = False
+        meta = {"seq": frame.seq, "timestamp_ms": frame.timestamp_ms, "status": out.status}
+        pub.frame(meta, chunk, out.intra, out.tail)
+        if (
+            pub.needs_snapshot
+            and out.status == "tracking"
+            and self.spec is not None
+            and self.spec.encoding is FrameEncoding.JPEG
+            and out.points
+        ):
+            width, height = image_size(FrameEncoding.JPEG, frame.payload)
+            pub.snapshot(
+                json.dumps(
+                    {
+                        "type": "snapshot",
+                        "jpeg_base64": base64.b64encode(frame.payload).decode("ascii"),
+                        "width": width,
+                        "height": height,
+                        "points": out.points,
+                    }
+                )
+            )
+
+    def _reply(self, out: Served, latency_ms: float) -> str:
+        """The frame reply: the compute side's JSON plus this connection's fields.
+
+        Equal to ``FrameReply.model_dump_json(exclude_none=True)``, without pydantic.
+        """
+        ts = "" if self.last_ts_done is None else f',"last_timestamp_ms":{self.last_ts_done}'
+        t0, next_pts = out.clock
+        return (
+            f'{out.reply_json},"latency_ms":{round(latency_ms, 3)!r},'
+            f'"n_dropped":{self.n_dropped},"resume":{{"session_id":{json.dumps(self.session_id)},'
+            f'"n_frames":{self.n_frames},"n_dropped":{self.n_dropped},'
+            f'"last_seq":{self.last_seq}{ts},"fba_t0_ms":{int(t0)},'
+            f'"fba_next_pts_ms":{float(next_pts)!r}}}}}'
         )
-        return reply.model_dump_json(exclude_none=True)
 
 
 def session_options(
