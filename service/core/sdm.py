@@ -341,7 +341,8 @@ def run_cascade(
     *,
     reframe: bool = False,
     fixed_su: bool = False,
-) -> tuple[NDArray[np.float64], NDArray[np.float32]]:
+    return_frame: bool = False,
+):
     """Apply the cascade from ``theta0``.
 
     The per-frame path: one face frame and one set of orientation maps, then every stage
@@ -355,17 +356,22 @@ def run_cascade(
         The final estimate.
     phi : ndarray of shape (D,), float32
         The last stage's input features, for the fit-quality estimate.
+    frame : (maps, affine)
+        Only with ``return_frame``: the face frame the last stage read.
     """
     if reframe:
         return run_cascade_reference(grey, lgeom, spec, stages, theta0, reframe=True,
-                                     fixed_su=fixed_su)
+                                     fixed_su=fixed_su, return_frame=return_frame)
     f, aff = face_frame(grey, spec, theta0[:N_POSE])
     maps = orientation_maps(f, spec)
     st = _stacked(stages)
-    return _cascade(maps, aff, np.ascontiguousarray(theta0, dtype=np.float64),
-                    lgeom._flat_mean, lgeom._flat_basis,  # type: ignore[attr-defined]
-                    st.weights_t, st.offsets, spec.cell_offsets_first, spec.cell, spec.grid,
-                    np.float32(spec.clip), *((SU.start, SU.stop) if fixed_su else (0, 0)))
+    th, phi = _cascade(maps, aff, np.ascontiguousarray(theta0, dtype=np.float64),
+                       lgeom._flat_mean, lgeom._flat_basis,  # type: ignore[attr-defined]
+                       st.weights_t, st.offsets, spec.cell_offsets_first, spec.cell, spec.grid,
+                       np.float32(spec.clip), *((SU.start, SU.stop) if fixed_su else (0, 0)))
+    if return_frame:
+        return th, phi, (maps, aff)
+    return th, phi
 
 
 def run_cascade_reference(
@@ -377,7 +383,8 @@ def run_cascade_reference(
     *,
     reframe: bool = False,
     fixed_su: bool = False,
-) -> tuple[NDArray[np.float64], NDArray[np.float32]]:
+    return_frame: bool = False,
+):
     """:func:`run_cascade` stage by stage in numpy (the reference of the compiled path)."""
     th = theta0.copy()
     frame = None
@@ -388,6 +395,8 @@ def run_cascade_reference(
         if fixed_su:
             n[SU] = 0.0
         th = apply_norm_delta(th, n)
+    if return_frame:
+        return th, phi, frame
     return th, phi
 
 

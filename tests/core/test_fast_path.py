@@ -136,3 +136,13 @@ def test_result_read_out_equals_the_geometry_and_markup_head(model, clip_frames)
         np.testing.assert_allclose(r.points, project_points(verts, th[:N_POSE]), rtol=0,
                                    atol=1e-9)
         np.testing.assert_allclose(r.landmarks, head.points(model.geom, th), rtol=0, atol=1e-9)
+
+
+def test_cascade_returns_the_frame_it_read(model, clip_frames):
+    grey = cv2.cvtColor(clip_frames[3], cv2.COLOR_BGR2GRAY)
+    th0 = model.pose_from_box(320.0, 240.0, 200.0)
+    a = run_cascade(grey, model.lgeom, model.spec, model.stages, th0, return_frame=True)
+    b = run_cascade_reference(grey, model.lgeom, model.spec, model.stages, th0,
+                              return_frame=True)
+    np.testing.assert_array_equal(a[2][0], b[2][0].astype(np.float32))
+    np.testing.assert_array_equal(a[2][1], b[2][1])
