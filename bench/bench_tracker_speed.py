@@ -18,6 +18,12 @@ repeat prints the medians and the ratios of medians; the summary is the median o
 repeats. ``--profile`` adds the per-stage cost of the per-frame path on the tracked poses
 (each step timed alone, so warmer than in the pipeline).
 
+glibc's malloc is told not to trim its heap nor to map large blocks one by one
+(``mallopt``, as ``MALLOC_TRIM_THRESHOLD_``/``MALLOC_MMAP_THRESHOLD_`` would): otherwise
+freeing a decoded frame can hand its pages back and the next decode faults 900 kB of fresh
+pages in, which made the BGR decode 1.7-3.5 ms instead of 0.95 ms in this loop depending on
+what the tracker allocated, an artefact of the allocator, not of the decoder.
+
 Run on one core (``cv2.setNumThreads(1)`` and one BLAS thread are set here)::
 
     taskset -c 0 .venv/bin/python bench/bench_tracker_speed.py --repeats 5 --profile
@@ -48,6 +54,19 @@ from service.core.tracker import Tracker, TrackerOptions  # noqa: E402
 from service.core.video import read_frames  # noqa: E402
 
 SKIP = 5
+
+
+def _steady_malloc() -> bool:
+    """No heap trimming, no per-block mmap (glibc); False where that is not available."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        m_trim_threshold, m_top_pad, m_mmap_threshold = -1, -2, -3
+        return all(libc.mallopt(opt, val) == 1 for opt, val in (
+            (m_trim_threshold, 1 << 30), (m_top_pad, 16 << 20), (m_mmap_threshold, 1 << 30)))
+    except OSError:
+        return False
 
 
 def _ns(fn) -> int:
@@ -165,6 +184,7 @@ def main() -> int:
                     help="also track the pre-decoded frames (eval_tracker's Table 1 loop)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
+    steady = _steady_malloc()
     model = ensure_model()
     frames = [cv2.resize(f, (640, 480), interpolation=cv2.INTER_LINEAR)
               for f in read_frames(settings.data_dir() / "faces" / args.clip, args.frames)]
@@ -172,7 +192,7 @@ def main() -> int:
     aff = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else "?"
     print(f"clip {args.clip} at 640x480, {len(frames)} frames, JPEG q85 "
           f"{np.mean([len(j) for j in jpgs]) / 1e3:.1f} kB; cores {aff}; "
-          f"load {os.getloadavg()[0]:.2f}")
+          f"load {os.getloadavg()[0]:.2f}; steady malloc {steady}")
     one_repeat(model, frames[:40], jpgs[:40])  # warm caches and kernels
     rows = []
     cold = " track BGR cold us | cold / decode BGR |" if args.cold else ""
