@@ -177,8 +177,16 @@ class HostedSession:
         self.calibration = calibration  # the last one the client was told of (or gave)
 
 
-def _finite(v: float) -> float | None:
-    return v if math.isfinite(v) else None  # JSON has no NaN; pydantic writes null too
+_ENCODE = json.JSONEncoder(separators=(",", ":")).encode
+
+
+def _nulls(obj: Any) -> Any:
+    """``obj`` with every non-finite float replaced by None (as pydantic writes them)."""
+    if isinstance(obj, dict):
+        return {k: _nulls(v) for k, v in obj.items()}
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
 
 
 def frame_reply_json(frame: Frame, sf: SessionFrame, track_ms: float, o: ReplyOptions) -> str:
@@ -186,7 +194,7 @@ def frame_reply_json(frame: Frame, sf: SessionFrame, track_ms: float, o: ReplyOp
 
     Equal, once the event loop's fields are appended, to the pydantic model's
     ``model_dump_json(exclude_none=True)`` (a test holds it to that), at a fraction of the
-    cost: plain dicts and ``json.dumps``.
+    cost: plain dicts and one C ``json`` encoder call.
     """
     r = sf.result
     d: dict[str, Any] = {
@@ -195,13 +203,11 @@ def frame_reply_json(frame: Frame, sf: SessionFrame, track_ms: float, o: ReplyOp
     }  # fmt: skip
     if o.json_params:
         p = r.pose
-        d["pose"] = {"rx": _finite(p.rx), "ry": _finite(p.ry), "rz": _finite(p.rz),
-                     "tx": _finite(p.tx), "ty": _finite(p.ty), "scale": _finite(p.scale)}
-        d["action_units"] = {
-            name: _finite(float(v)) for name, v in zip(AU_NAMES, r.action_units, strict=True)
-        }
+        d["pose"] = {"rx": p.rx, "ry": p.ry, "rz": p.rz, "tx": p.tx, "ty": p.ty,
+                     "scale": p.scale}  # fmt: skip
+        d["action_units"] = dict(zip(AU_NAMES, r.action_units.tolist(), strict=True))
     if o.json_params or o.fap:
-        d["faps"] = {str(k): int(v) for k, v in sf.faps.items()}
+        d["faps"] = sf.faps  # int keys become JSON strings, values are ints
     if o.json_params:
         err = float(r.error)
         if math.isfinite(err):
@@ -214,7 +220,9 @@ def frame_reply_json(frame: Frame, sf: SessionFrame, track_ms: float, o: ReplyOp
     d["fba_bytes"] = len(sf.chunk) if o.fba else 0
     d["fba_tail"] = sf.tail.hex() if o.fba else ""
     d["intra"] = bool(sf.intra)
-    text = json.dumps(d, separators=(",", ":"), allow_nan=False)
+    text = _ENCODE(d)
+    if "NaN" in text or "Infinity" in text:  # rare: a non-finite pose or unit value
+        text = _ENCODE(_nulls(d))
     return text[:-1]
 
 

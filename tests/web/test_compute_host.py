@@ -7,12 +7,14 @@ import json
 import os
 import signal
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
+from service.core.types import Pose
 from service.session import SessionOptions, TrackingSession
 from service.web.compute import (
     Frame,
@@ -108,6 +110,11 @@ def test_rendered_reply_equals_the_protocol_model(model, jpegs, outputs):
                         frame_reply_json(fr, t.frame, t.track_ms, outputs), False, t.frame.clock)
         assert json.loads(conn._reply(served, 1.25)) == _pydantic_reply(
             fr, t.frame, t.track_ms, outputs)
+    # a non-finite pose or unit value is null in both
+    r = t.frame.result
+    odd = replace(t.frame, result=replace(r, pose=Pose(rx=float("nan"), ty=float("inf"))))
+    served = served._replace(reply_json=frame_reply_json(fr, odd, t.track_ms, outputs))
+    assert json.loads(conn._reply(served, 1.25)) == _pydantic_reply(fr, odd, t.track_ms, outputs)
 
 
 def test_serve_frame_reports_a_calibration_once(model, jpegs):
