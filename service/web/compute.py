@@ -604,6 +604,17 @@ class _Child:
         finally:
             self._pending.pop(cid, None)
 
+    def post(self, fn: Any, *args: Any) -> None:
+        """Run ``fn(*args)`` in the child without waiting for it (its result is dropped).
+
+        For releasing state: a closing session never waits for a busy (or niced) process.
+        """
+        ch = self._channel
+        if not self.alive or ch is None or ch.transport is None or ch.transport.is_closing():
+            return
+        data = pickle.dumps((next(self._ids), fn, args), protocol=pickle.HIGHEST_PROTOCOL)
+        ch.transport.writelines((_LEN.pack(len(data)), data))
+
     def close(self, timeout: float = 5.0) -> None:
         self.alive = False
         with contextlib.suppress(OSError):
@@ -705,11 +716,14 @@ class ProcessHost:
 
     @staticmethod
     async def _release(child: _Child | None, fn: Any, *args: Any) -> None:
-        """Uncount a session or upload and run ``fn(*args)`` to drop its state (if alive)."""
+        """Uncount a session or upload and have ``fn(*args)`` drop its state.
+
+        Not waited for: the channel keeps the order, and a busy process must not hold up a
+        close.
+        """
         assert child is not None
         child.n_sessions -= 1
-        if child.alive:
-            await child.call(fn, *args)
+        child.post(fn, *args)
 
     async def open(
         self, sid: str, options: SessionOptions, spec: FrameSpec, reply: ReplyOptions
@@ -787,9 +801,8 @@ class ProcessHost:
         """Drop a session's state where it is and uncount it at home."""
         assert handle.child is not None
         handle.child.n_sessions -= 1
-        where = handle.where
-        if where is not None and where.alive:
-            await where.call(_child_close, handle.sid)
+        if handle.where is not None:
+            handle.where.post(_child_close, handle.sid)  # not waited for (see _release)
 
     def shutdown(self) -> None:
         """Stop the children (each exits when its channel closes)."""
