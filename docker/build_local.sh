@@ -5,8 +5,9 @@
 # `python:3.11-slim` image; this script supplies, on these machines, what a registry would:
 #
 #   daemon   install docker.io + docker-compose if missing, start dockerd if not running
-#   base     make local stand-ins for `python:3.11-slim` and `nginx:1.22` (debootstrap
-#            bookworm rootfs -> `docker import`), skipped when the tags already exist
+#   base     make local stand-ins for `python:3.11-slim`, `nginx:1.22` and `redis:7.0` (the
+#            compose stack's room relay) (debootstrap bookworm rootfs -> `docker import`),
+#            skipped when the tags already exist
 #   context  fill the git-ignored build context docker/context/: app/ the project's own wheel
 #            (pip wheel --no-deps), wheels/ every dependency (pip download) and
 #            wheels/requirements.txt (the project's dependency list)
@@ -26,6 +27,7 @@ CONTEXT="$HERE/context"
 PIP="${PIP:-python3 -m pip}"
 PY_BASE_TAG="python:3.11-slim"
 NGINX_BASE_TAG="nginx:1.22"
+REDIS_BASE_TAG="${FACETRACK_REDIS_IMAGE:-redis:7.0}"
 mkdir -p "$STATE"
 
 log() { printf '[build_local %(%H:%M:%S)T] %s\n' -1 "$*" >&2; }
@@ -109,7 +111,7 @@ import_rootfs() {
 }
 
 build_bases() {
-    # The two debootstraps are mostly downloads: run them side by side.
+    # The debootstraps are mostly downloads: run them side by side.
     local pids=()
     if ! docker image inspect "$PY_BASE_TAG" >/dev/null 2>&1; then
         # Stand-in for the official image: same tag, `python3`/`python` on PATH, venv works.
@@ -130,6 +132,15 @@ build_bases() {
         pids+=($!)
     else
         log "$NGINX_BASE_TAG present"
+    fi
+    if ! docker image inspect "$REDIS_BASE_TAG" >/dev/null 2>&1; then
+        # Stand-in for the official redis image (Debian's redis-server 7.0, user `redis`).
+        import_rootfs "$REDIS_BASE_TAG" redis-server \
+            --change 'EXPOSE 6379' \
+            --change 'CMD ["redis-server"]' &
+        pids+=($!)
+    else
+        log "$REDIS_BASE_TAG present"
     fi
     local pid rc=0
     for pid in "${pids[@]}"; do wait "$pid" || rc=1; done

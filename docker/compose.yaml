@@ -14,6 +14,12 @@
 #
 #   FACETRACK_MODELS          where the trained model lives: default the named volume `models`;
 #                             or a host folder holding default.npz (absolute or ./ path)
+#   FACETRACK_ROOMS_REDIS_URL rooms across replicas relay through this Redis (default the
+#                             stack's own `redis` service)
+#
+# TLS termination in nginx (https:// and wss:// on FACETRACK_HTTPS_PORT, default 8443):
+#   FACETRACK_TLS_DIR=/path/with/cert.pem+key.pem \
+#   docker-compose -f docker/compose.yaml -f docker/compose.tls.yaml up -d --scale app=2
 #
 # The one-shot `model` service builds the model from /data into that place unless it is
 # already there; then the replicas start and mount it read-only. The image itself holds no
@@ -64,6 +70,12 @@ services:
       FACETRACK_MAX_UPLOAD_BYTES: ${FACETRACK_MAX_UPLOAD_BYTES:-}
       FACETRACK_MAX_UPLOAD_FRAMES: ${FACETRACK_MAX_UPLOAD_FRAMES:-}
       FACETRACK_API_KEYS: ${FACETRACK_API_KEYS:-}
+      FACETRACK_ALLOWED_ORIGINS: ${FACETRACK_ALLOWED_ORIGINS:-}
+      FACETRACK_MAX_WATCHERS: ${FACETRACK_MAX_WATCHERS:-}
+      FACETRACK_MAX_WATCHER_QUEUE: ${FACETRACK_MAX_WATCHER_QUEUE:-}
+      # Rooms: a publisher and its watchers may land on different replicas; the replicas
+      # relay room events through Redis pub/sub (docs/protocol.md, Rooms).
+      FACETRACK_ROOMS_REDIS_URL: ${FACETRACK_ROOMS_REDIS_URL:-redis://redis:6379/0}
       OMP_NUM_THREADS: "1"
       OPENBLAS_NUM_THREADS: "1"
     volumes:
@@ -74,6 +86,8 @@ services:
     depends_on:
       model:
         condition: service_completed_successfully
+      redis:
+        condition: service_healthy
     healthcheck:
       test: ["CMD", "python3", "-c", "import sys, urllib.request as u; sys.exit(u.urlopen('http://127.0.0.1:8000/readyz', timeout=2).status != 200)"]
       interval: 5s
@@ -94,10 +108,35 @@ services:
     cap_drop:
       - ALL
 
+  # The room relay: pub/sub only, nothing stored (no snapshots, no AOF), on the compose network
+  # only (no published port).
+  redis:
+    image: ${FACETRACK_REDIS_IMAGE:-redis:7.0}
+    user: redis
+    command: ["redis-server", "--save", "", "--appendonly", "no", "--protected-mode", "no",
+              "--bind", "0.0.0.0", "--port", "6379"]
+    expose:
+      - "6379"
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 5s
+      timeout: 3s
+      retries: 3
+    restart: unless-stopped
+    cpus: 0.5
+    mem_limit: 128m
+    pids_limit: 64
+    read_only: true
+    security_opt:
+      - no-new-privileges:true
+    cap_drop:
+      - ALL
+
   nginx:
     image: nginx:1.22
     volumes:
       - ./nginx/nginx.conf:/etc/nginx/nginx.conf:ro
+      - ./nginx:/etc/nginx/facetrack:ro
     ports:
       - "${FACETRACK_BIND:-127.0.0.1}:${FACETRACK_HTTP_PORT:-8080}:80"
     depends_on:

@@ -15,3 +15,5 @@ data:
   FACETRACK_IDLE_TIMEOUT_S: "30"
   OMP_NUM_THREADS: "1"
   OPENBLAS_NUM_THREADS: "1"
+  # Rooms across pods: the relay of redis.yaml.
+  FACETRACK_ROOMS_REDIS_URL: redis://facetrack-redis:6379/0

@@ -12,6 +12,7 @@ resources:
   - service.yaml
   - hpa.yaml
   - pdb.yaml
+  - redis.yaml
 images:
   - name: facetrack
     newTag: latest

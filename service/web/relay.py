@@ -102,10 +102,16 @@ class RedisRelay:
     # -- lifecycle -------------------------------------------------------------------------
 
     async def start(self) -> None:
-        """Check Redis answers, then start the reader, writer and keeper tasks."""
-        await self.redis.ping()
-        # a pub/sub connection only reads once it has a subscription: a private channel
-        await self.pubsub.subscribe(_PREFIX + "_")
+        """Start the reader, writer and keeper tasks.
+
+        Redis need not be up yet (a pod may start before it): until it answers, rooms work
+        within this replica, and the tasks keep retrying.
+        """
+        try:
+            async with asyncio.timeout(5.0):
+                await self.redis.ping()
+        except Exception as exc:
+            log.warning("room relay: Redis does not answer yet (%s); retrying", exc)
         self._tasks = [
             asyncio.create_task(self._reader(), name="relay-reader"),
             asyncio.create_task(self._writer(), name="relay-writer"),
@@ -145,9 +151,13 @@ class RedisRelay:
     async def claim(self, room: str, session_id: str) -> bool:
         """``SET owner NX``; a resuming publisher (same session id) takes its room back."""
         key = _channel(room) + ":owner"
-        if await self.redis.set(key, session_id, nx=True, px=self.ttl_ms):
+        try:
+            if await self.redis.set(key, session_id, nx=True, px=self.ttl_ms):
+                return True
+            owner = await self.redis.get(key)
+        except Exception as exc:  # no Redis: only this replica's rooms can be checked
+            log.warning("room relay: cannot claim room %s in Redis (%s)", room, exc)
             return True
-        owner = await self.redis.get(key)
         if owner is not None and owner.decode() == session_id:
             await self.redis.set(key, session_id, px=self.ttl_ms)
             return True
@@ -268,8 +278,14 @@ class RedisRelay:
 
     async def _reader(self) -> None:
         ps = self.pubsub
+        base = False  # a pub/sub connection only reads once it has a subscription
         while True:
             try:
+                if not base:
+                    await ps.subscribe(_PREFIX + "_")
+                    base = True
+                    for channel in self.subscriptions:  # after a lost connection
+                        await ps.subscribe(channel)
                 for channel, on in list(self.sub_wanted.items()):
                     del self.sub_wanted[channel]
                     if on and channel not in self.subscriptions:

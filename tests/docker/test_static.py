@@ -37,8 +37,8 @@ def _k8s_docs() -> list[dict]:
     return docs
 
 
-def _kind(kind: str) -> dict:
-    (doc,) = [d for d in _k8s_docs() if d["kind"] == kind]
+def _kind(kind: str, name: str = "facetrack") -> dict:
+    (doc,) = [d for d in _k8s_docs() if d["kind"] == kind and d["metadata"]["name"] == name]
     return doc
 
 
@@ -105,11 +105,70 @@ def test_compose_nginx_fronts_app_and_demo_client_is_optional():
 
 def test_nginx_conf_is_websocket_aware():
     conf = (DOCKER / "nginx" / "nginx.conf").read_text()
+    conf += (DOCKER / "nginx" / "locations.conf").read_text()
     assert "proxy_http_version 1.1;" in conf
     assert "proxy_set_header Upgrade $http_upgrade;" in conf
     assert "proxy_set_header Connection $connection_upgrade;" in conf
     assert re.search(r"upstream facetrack \{[^}]*server app:8000", conf)
     assert re.search(r"proxy_read_timeout\s+\d{3,}s;", conf)
+
+
+def test_rooms_relay_in_compose_and_nginx_keeps_the_host_port():
+    services = _compose()["services"]
+    app, redis = services["app"], services["redis"]
+    assert app["depends_on"]["redis"]["condition"] == "service_healthy"
+    assert "redis://redis:6379" in app["environment"]["FACETRACK_ROOMS_REDIS_URL"]
+    assert "ports" not in redis and redis["read_only"] is True
+    assert "--save" in redis["command"] and "healthcheck" in redis
+    # the same-origin rule compares Origin with Host: nginx must pass the port along
+    assert "proxy_set_header Host $http_host;" in (DOCKER / "nginx" / "locations.conf").read_text()
+
+
+def test_tls_overlay_terminates_in_nginx():
+    tls = yaml.safe_load((DOCKER / "compose.tls.yaml").read_text())["services"]["nginx"]
+    assert any(str(p).endswith(":443") for p in tls["ports"])
+    conf = (DOCKER / "nginx" / "tls.conf").read_text()
+    assert re.search(r"listen 443 ssl;", conf)
+    assert "include /etc/nginx/facetrack/locations.conf;" in conf
+    assert "include /etc/nginx/facetrack.d/*.conf;" in (DOCKER / "nginx" / "nginx.conf").read_text()
+
+
+def test_k8s_rooms_relay():
+    sts = _kind("StatefulSet", "facetrack-redis")
+    svc = _kind("Service", "facetrack-redis")
+    labels = sts["spec"]["template"]["metadata"]["labels"]
+    assert svc["spec"]["selector"].items() <= labels.items()
+    url = _kind("ConfigMap", "facetrack-config")["data"]["FACETRACK_ROOMS_REDIS_URL"]
+    assert url == f"redis://{svc['metadata']['name']}:{svc['spec']['ports'][0]['port']}/0"
+    # the tracking Service must not select the relay's pods
+    assert not _kind("Service")["spec"]["selector"].items() <= labels.items()
+
+
+@pytest.mark.skipif(shutil.which("nginx") is None, reason="nginx not installed")
+def test_nginx_conf_syntax(tmp_path):
+    """`nginx -t` on the stack's config, with and without the TLS server (paths made local)."""
+    import shutil as sh
+
+    etc = tmp_path / "facetrack"
+    sh.copytree(DOCKER / "nginx", etc)
+    (tmp_path / "tls").mkdir()
+    subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1", "-subj",
+         "/CN=localhost", "-keyout", str(tmp_path / "tls" / "key.pem"), "-out",
+         str(tmp_path / "tls" / "cert.pem")], check=True, capture_output=True)  # fmt: skip
+    for f in etc.glob("*.conf"):
+        text = f.read_text().replace("/etc/nginx/facetrack/", f"{etc}/")
+        text = text.replace("/etc/nginx/facetrack.d/", f"{tmp_path}/d/")
+        text = text.replace("/etc/nginx/tls/", f"{tmp_path}/tls/")
+        text = text.replace("server app:8000", "server 127.0.0.1:9")
+        f.write_text(text.replace("pid /tmp/nginx.pid;", f"pid {tmp_path}/nginx.pid;"))
+    for with_tls in (False, True):
+        if with_tls:
+            (tmp_path / "d").mkdir()
+            sh.copy(etc / "tls.conf", tmp_path / "d" / "tls.conf")
+        r = subprocess.run(["nginx", "-t", "-p", str(tmp_path), "-c", str(etc / "nginx.conf")],
+                           capture_output=True, text=True, check=False)  # fmt: skip
+        assert r.returncode == 0, r.stderr
 
 
 @pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose not installed")
@@ -159,7 +218,7 @@ def test_k8s_configmap_names_only_facetrack_settings():
     known = {f"FACETRACK_{n.upper()}" for n in WebSettings.__dataclass_fields__}
     known |= {"FACETRACK_DATA_DIR", "FACETRACK_MODEL_DIR"}
     known |= {"OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS"}
-    assert set(_kind("ConfigMap")["data"]) <= known
+    assert set(_kind("ConfigMap", "facetrack-config")["data"]) <= known
 
 
 @pytest.mark.skipif(
