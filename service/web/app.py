@@ -657,9 +657,19 @@ class _Connection:
             and self.spec.encoding is FrameEncoding.JPEG
             and out.points
         ):
+            # the most neutral, frontal frame of the first tracked ones textures the far end
+            try:
+                d = json.loads(out.reply_json + "}")
+                pose, aus = d.get("pose") or {}, d.get("action_units") or {}
+                score = sum(abs(v) for v in aus.values()) + 2 * sum(
+                    abs(pose.get(k, 0.0)) for k in ("rx", "ry", "rz")
+                )
+            except ValueError:
+                score = 0.0
             width, height = image_size(FrameEncoding.JPEG, frame.payload)
-            pub.snapshot(
-                json.dumps(
+            pub.offer_snapshot(
+                score,
+                lambda: json.dumps(
                     {
                         "type": "snapshot",
                         "jpeg_base64": base64.b64encode(frame.payload).decode("ascii"),
@@ -667,7 +677,7 @@ class _Connection:
                         "height": height,
                         "points": out.points,
                     }
-                )
+                ),
             )
 
     def _reply(self, out: Served, latency_ms: float) -> str:

@@ -27,6 +27,7 @@ import json
 import logging
 import re
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -272,6 +273,10 @@ class Room:
         self.publisher, self.local, self.snapshot = None, False, None
 
 
+#: Tracked frames among which the room's snapshot is chosen (the most neutral, frontal one).
+SNAPSHOT_WINDOW = 25
+
+
 class Publication:
     """A publishing session's handle on its room (all calls are synchronous and cheap)."""
 
@@ -280,6 +285,24 @@ class Publication:
         self.room = room
         self.info = info
         self.closed = False
+        self._best: tuple[float, str] | None = None
+        self._n_offered = 0
+
+    def offer_snapshot(self, score: float, make: Callable[[], str]) -> None:
+        """Offer a tracked frame as the snapshot (the lowest score of the first offers wins).
+
+        The best of the first :data:`SNAPSHOT_WINDOW` offers is sent; ``make`` builds its
+        message, only when it is the best so far. ``score``: how far from neutral and frontal
+        the face is (sum of |action units| + 2 x sum of |rotation| in radians).
+        """
+        if self.room.snapshot is not None:
+            return
+        if self._best is None or score < self._best[0]:
+            self._best = (score, make())
+        self._n_offered += 1
+        if self._n_offered >= SNAPSHOT_WINDOW:
+            self.snapshot(self._best[1])
+            self._best = None
 
     @property
     def needs_snapshot(self) -> bool:

@@ -10,7 +10,7 @@ from starlette.websockets import WebSocketDisconnect
 
 from service.fap.fba import EncoderOptions, FbaEncoder, decode
 from service.web.protocol import CloseCode
-from service.web.rooms import FBA_HEADER, PublisherInfo, RoomHub
+from service.web.rooms import FBA_HEADER, SNAPSHOT_WINDOW, PublisherInfo, RoomHub
 
 from .helpers import frame, hello
 
@@ -75,18 +75,18 @@ def test_early_watcher_gets_the_whole_stream(app_factory, jpegs):
         _watch(w)
         with c.websocket_connect("/v1/track") as p:
             header = _open_publisher(p)
-            stream, replies = _publish(p, jpegs[:30])
+            stream, replies = _publish(p, jpegs[:40])
         types, data, frames, end = _watch_all(w)
         with pytest.raises(WebSocketDisconnect) as closed:
             w.receive_json()
         assert closed.value.code == 1000
     assert types[0] == "publisher"
     assert "snapshot" in types  # the publisher was tracking
-    assert [f["seq"] for f in frames] == list(range(30))
+    assert [f["seq"] for f in frames] == list(range(40))
     assert frames[0]["intra"]
     # byte for byte the publisher's own stream: header, every chunk, the end chunk
     assert data == header + stream
-    assert len(decode(data)) == 30
+    assert len(decode(data)) == 40
 
 
 def test_snapshot_carries_the_mesh_on_a_jpeg(app_factory, jpegs):
@@ -96,10 +96,16 @@ def test_snapshot_carries_the_mesh_on_a_jpeg(app_factory, jpegs):
         _watch(w)
         with c.websocket_connect("/v1/track") as p:
             _open_publisher(p, room="snap")
-            _publish(p, jpegs[:5])
+            _, replies = _publish(p, jpegs[:40])
+        n_frames = 0
         while (m := w.receive_json())["type"] != "snapshot":
+            n_frames += m["type"] == "frame"
             if m.get("fba_bytes") or m.get("fba_header_bytes"):
                 w.receive_bytes()
+    # chosen among the first SNAPSHOT_WINDOW tracked frames: sent after them
+    tracked = [r for r in replies if r["status"] == "tracking"]
+    assert n_frames >= SNAPSHOT_WINDOW
+    assert tracked[SNAPSHOT_WINDOW - 1]["seq"] < n_frames
     assert m["width"] == 400 and m["height"] == 300
     assert len(m["points"]) == 113
     import base64
