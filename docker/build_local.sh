@@ -175,8 +175,12 @@ with zipfile.ZipFile(sys.argv[1]) as z:
     msg = Parser().parsestr(z.read(meta).decode())
 for req in msg.get_all("Requires-Dist") or []:
     # the base (client) dependencies and the service's `server` extra, without the marker
+    # (other markers are left to the image's pip; an extra's own markers are dropped)
     name, _, marker = req.partition(";")
-    if not marker.strip() or marker.replace(" ", "").replace("'", '"') == 'extra=="server"':
+    flat = marker.replace(" ", "").replace("'", '"')
+    if "extra==" not in flat:
+        print(req.strip())
+    elif 'extra=="server"' in flat:
         print(name.strip())
 PY
     # Download only when the dependency list changed since the last complete download.
