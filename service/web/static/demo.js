@@ -240,6 +240,7 @@ function startSession() {
   state.session = session;
   session.addEventListener("ready", (e) => {
     state.connected = true;
+    if (state.far.source === "own") $("farState").textContent = "your session's FBA stream (loopback)";
     setConn(`session ${e.detail.session_id.slice(0, 8)}${room ? ` → room ${room}` : ""}`, "ok");
   });
   session.addEventListener("reconnecting", (e) => {
