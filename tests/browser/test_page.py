@@ -56,34 +56,42 @@ def check_animated_face(imgs: list[np.ndarray]) -> None:
     assert max(diffs) > 0.5, f"the far end does not move: mean abs differences {diffs}"
 
 
-MOUTH_JS = """(() => {
-  const [x0, y0, x1, y1] = facetrack.far.mouth.map(Math.round);
-  const img = document.getElementById("far").getContext("2d")
-    .getImageData(x0, y0, Math.max(1, x1 - x0 + 1), Math.max(1, y1 - y0 + 1)).data;
-  let dark = 0;
-  for (let i = 0; i < img.length; i += 4) if ((img[i] + img[i + 1] + img[i + 2]) / 3 < 70) dark++;
-  return [facetrack.far.lastFaps["3"] || 0, dark / (img.length / 4), y1 - y0];
-})()"""
+MOUTH_JS = """(() => [facetrack.far.lastFaps["3"] || 0, facetrack.far.mouth,
+                      document.getElementById("far").toDataURL("image/png")])()"""
 
 
 def check_mouth_opens(page, duration_s: float = 18.0) -> None:
-    """Over one loop of the clip the far end's mouth opens: dark pixels between the lips."""
+    """Over one loop of the clip the far end's mouth opens: background shows between the lips.
+
+    The jaw FAP, the outer lip contour's box (feature points 8.1-8.4) and the canvas pixels
+    are read in one evaluation, so they belong to the same drawn frame.
+    """
     samples = []
     deadline = time.monotonic() + duration_s
     while time.monotonic() < deadline:
-        # the jaw FAP, the lips' box and the canvas pixels in it, read in one go (same frame)
-        jaw, dark, gap = page.evaluate(MOUTH_JS)
-        samples.append((jaw, dark, shot(page, "#far", "far_mouth_sample"), gap))
+        jaw, box, url = page.evaluate(MOUTH_JS)
+        img = cv2.imdecode(np.frombuffer(base64.b64decode(url.split(",", 1)[1]), np.uint8),
+                           cv2.IMREAD_COLOR)
+        x0, y0, x1, y1 = (int(round(v)) for v in box)
+        mouth = img[max(0, y0) : y1 + 1, max(0, x0) : x1 + 1].astype(int)
+        # the canvas background (#181818) shows through an open mouth
+        dark = int((np.abs(mouth - BG).max(axis=2) < 12).sum()) if mouth.size else 0
+        samples.append((jaw, dark, img, y1 - y0, (x0, y0, x1, y1)))
         time.sleep(0.15)
     samples.sort(key=lambda t: t[0])
     closed, opened = samples[0], samples[-1]
     SHOTS.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(SHOTS / "far_mouth_closed.png"), closed[2])
-    cv2.imwrite(str(SHOTS / "far_mouth_open.png"), opened[2])
+    for name, smp in (("closed", closed), ("open", opened)):
+        cv2.imwrite(str(SHOTS / f"far_mouth_{name}.png"), smp[2])
+        boxed = smp[2].copy()
+        cv2.rectangle(boxed, smp[4][:2], smp[4][2:], (0, 255, 255), 1)
+        cv2.imwrite(str(SHOTS / f"far_mouth_{name}_box.png"), boxed)
     assert opened[0] > closed[0] + 200, f"open_jaw only spans {closed[0]}..{opened[0]}"
     assert opened[3] > closed[3] + 5, f"lips {closed[3]} px apart closed, {opened[3]} open"
-    assert opened[1] > closed[1] + 0.08, (
-        f"no dark mouth opening: {closed[1]:.2f} dark closed vs {opened[1]:.2f} open"
+    # an area, not a share: a closed mouth's box is a few pixels high
+    assert opened[1] > max(300, 2 * closed[1]), (
+        f"no mouth opening: {closed[1]} background pixels between the lips closed, "
+        f"{opened[1]} open (jaw {closed[0]} vs {opened[0]})"
     )
 
 
@@ -141,6 +149,10 @@ def test_page_tracks_a_face_and_plays_it_at_the_far_end(serve, new_page):
     wait_for(page, "facetrack.session.endReply !== null", 20, "the end reply")
     data, n_planes = fba_from_page(page)
     assert len(decode(data)) == n_planes  # complete with the server's end chunk
+    with page.expect_download() as dl:  # what a user saves with "Download .fba"
+        page.click("#download")
+    saved = Path(dl.value.path()).read_bytes()
+    assert saved == data and saved.endswith(b"\x00\x00\x01\xb1")
 
 
 def test_two_page_call_through_rooms(serve, new_page):

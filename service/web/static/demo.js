@@ -341,6 +341,7 @@ async function start() {
     capturing = true;
     scheduleFrame();
     $("stop").disabled = false;
+    $("download").disabled = false;
   } catch (exc) {
     log(`could not start: ${exc && exc.reason ? `${exc.code} ${exc.reason}` : exc}`);
     $("start").disabled = false;
@@ -363,6 +364,15 @@ async function stop() {
   setConn("ended");
 }
 
+$("download").addEventListener("click", () => {
+  if (!session) return;
+  const url = URL.createObjectURL(new Blob([session.fbaBytes()], { type: "application/octet-stream" }));
+  const a = document.createElement("a");
+  a.href = url;
+  a.download = "facetrack.fba";
+  a.click();
+  setTimeout(() => URL.revokeObjectURL(url), 1000);
+});
 $("start").addEventListener("click", start);
 $("stop").addEventListener("click", stop);
 window.facetrackStop = stop;
