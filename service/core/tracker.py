@@ -10,12 +10,14 @@ every frame, so small biases cannot pile up (see docs/tracker.md).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from .face import AU, N_POSE, SU, project_points
@@ -57,8 +59,13 @@ class TrackerOptions:
         A detection's fitted mesh must overlap its box by this IoU to be considered.
     rotated_search_every : int
         When the finder has nothing, every this many searches the cascade also looks at
-        the full-resolution frame, upright and rotated by ±25° (small or tilted faces);
-        0 disables it.
+        the frame at full resolution (up to ``max_detect_side``), upright and rotated by
+        ±25° (small or tilted faces); 0 disables it.
+    max_detect_side : int
+        That search runs on a copy reduced so its longer side is at most this many
+        pixels, so its cost is bounded by this size however large the frame (a 3840x2160
+        frame costs what a 640x480 one does; faces from about 24 / ``max_detect_side`` of
+        the frame's longer side up are found).
     """
 
     mode: str = "default"
@@ -73,6 +80,7 @@ class TrackerOptions:
     start_scales: tuple[float, ...] = (0.85, 1.0, 1.18)
     min_box_agreement: float = 0.3
     rotated_search_every: int = 3
+    max_detect_side: int = 640
 
     def __post_init__(self) -> None:
         if self.mode not in ("default", "paper"):
@@ -83,6 +91,8 @@ class TrackerOptions:
             raise ValueError(f"colour must be 'rgb' or 'grey', got {self.colour!r}")
         if self.calibration_frames < 0 or self.max_bad_frames < 1 or self.lost_after_frames < 1:
             raise ValueError("calibration_frames >= 0, max_bad_frames and lost_after_frames >= 1")
+        if self.max_detect_side < 48:
+            raise ValueError(f"max_detect_side must be >= 48, got {self.max_detect_side}")
 
 
 @dataclass(frozen=True)
@@ -419,13 +429,22 @@ class Tracker:
         self._n_searches += 1
         if not boxes and self.options.rotated_search_every and (
                 self._n_searches % self.options.rotated_search_every == 1):
-            from .detect import DetectorOptions, detect_cascade, detect_cascade_rotated
+            from .detect import (
+                DetectorOptions,
+                detect_cascade,
+                detect_cascade_rotated,
+            )
+            from .detect import _downscale as downscale
+            from .detect import _scale_box as scale_box
 
-            # the finder's cascade works on a reduced frame; look harder: full resolution,
-            # upright and tilted
-            fine = DetectorOptions(cascade_max_side=max(48, *image.shape[:2]))
-            boxes = (detect_cascade(image, fine)
-                     or detect_cascade_rotated(image, options=fine))[: self.options.max_candidates]
+            # the finder's cascade works on a reduced frame; look harder: full resolution
+            # (bounded by max_detect_side), upright and tilted
+            grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+            small, k = downscale(grey, self.options.max_detect_side)
+            fine = DetectorOptions(cascade_max_side=max(48, *small.shape[:2]))
+            found = (detect_cascade(small, fine)
+                     or detect_cascade_rotated(small, options=fine))[: self.options.max_candidates]
+            boxes = [scale_box(b, k) for b in found]
         cands = [] if current is None else [current]
         for b in boxes:
             for k in self.options.start_scales:
@@ -445,7 +464,8 @@ class Tracker:
     def _plausible(self, th: NDArray[np.float64], shape: tuple[int, ...]) -> bool:
         h, w = shape[:2]
         s = th[5]
-        if not np.all(np.isfinite(th)) or s < self.options.min_scale_px or s > 2 * max(h, w):
+        if not math.isfinite(float(th.sum())) or s < self.options.min_scale_px \
+                or s > 2 * max(h, w):  # the sum is finite only if every element is
             return False
         if abs(th[0]) > 1.0 or abs(th[1]) > 1.2:
             return False
@@ -472,13 +492,48 @@ class Tracker:
     def _result(self, status: TrackStatus, ts: int, th: NDArray[np.float64], err: float,
                 n_iters: int, ms: float) -> TrackResult:
         g = self.model.geom
-        verts = g.vertices(th[SU], th[AU])
-        pts = project_points(verts, th[:N_POSE])
         head = self.model.heads.get("ibug68")
-        lms = head.points(g, th) if head is not None else np.zeros((0, 2))
+        if head is None:
+            verts = g.vertices(th[SU], th[AU])
+            pts, lms = project_points(verts, th[:N_POSE]), np.zeros((0, 2))
+        else:  # the read-out points are anchor vertices plus offsets: one compiled call
+            verts, pts, lms = _read_out(th, g._flat_mean, g._flat_basis,  # type: ignore[attr-defined]
+                                        head.anchors, head.offsets)
         return TrackResult(status=status, timestamp_ms=ts, pose=Pose.from_array(th[:N_POSE]),
                            action_units=th[AU] - self._au0, shape_units=th[SU].copy(),
                            points=pts,
                            vertices=verts, landmarks=lms, error=float(err),
                            n_iters=int(n_iters),
                            converged=bool(err <= self.error_threshold), ms=ms)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _read_out(th, flat_mean, flat_basis, anchors, offsets):
+    """Vertices ``(N, 3)``, their projection ``(N, 2)`` and the markup head's points ``(P, 2)``.
+
+    As ``FaceGeometry.vertices`` (the same BLAS product), ``project_points`` and
+    ``MarkupHead.points`` (anchor vertex plus offset), in one call.
+    """
+    verts = (flat_mean + np.dot(flat_basis, th[N_POSE:])).reshape(-1, 3)
+    rx, ry, rz, tx, ty, s = th[0], th[1], th[2], th[3], th[4], th[5]
+    cx, sx = math.cos(rx), math.sin(rx)
+    cy, sy = math.cos(ry), math.sin(ry)
+    cz, sz = math.cos(rz), math.sin(rz)
+    # rows 0 and 1 of Rz Ry Rx, scaled (image y points down)
+    a00, a01, a02 = cz * cy * s, (cz * sy * sx - sz * cx) * s, (cz * sy * cx + sz * sx) * s
+    a10, a11, a12 = sz * cy * -s, (sz * sy * sx + cz * cx) * -s, (sz * sy * cx - cz * sx) * -s
+    n = verts.shape[0]
+    pts = np.empty((n, 2))
+    for i in range(n):
+        v0, v1, v2 = verts[i, 0], verts[i, 1], verts[i, 2]
+        pts[i, 0] = v0 * a00 + v1 * a01 + v2 * a02 + tx
+        pts[i, 1] = v0 * a10 + v1 * a11 + v2 * a12 + ty
+    lms = np.empty((anchors.shape[0], 2))
+    for j in range(anchors.shape[0]):
+        i = anchors[j]
+        v0 = verts[i, 0] + offsets[j, 0]
+        v1 = verts[i, 1] + offsets[j, 1]
+        v2 = verts[i, 2] + offsets[j, 2]
+        lms[j, 0] = v0 * a00 + v1 * a01 + v2 * a02 + tx
+        lms[j, 1] = v0 * a10 + v1 * a11 + v2 * a12 + ty
+    return verts, pts, lms
