@@ -88,7 +88,8 @@ def free_port() -> int:
 class Serve:
     """A real ``facetrack serve`` process (one uvicorn worker, one compute process)."""
 
-    def __init__(self, log_dir: Path, port: int | None = None) -> None:
+    def __init__(self, log_dir: Path, port: int | None = None, **env: str) -> None:
+        self.env = env
         self.port = port or free_port()
         self.log_dir = log_dir
         self.url = f"http://127.0.0.1:{self.port}"
@@ -97,7 +98,7 @@ class Serve:
 
     def start(self, timeout_s: float = 90) -> None:
         exe = shutil.which("facetrack", path=str(Path(sys.executable).parent)) or "facetrack"
-        env = dict(os.environ, FACETRACK_IDLE_TIMEOUT_S="30", FACETRACK_MAX_FPS="30")
+        env = dict(os.environ, FACETRACK_IDLE_TIMEOUT_S="30", FACETRACK_MAX_FPS="30", **self.env)
         self.n_starts += 1
         log = (self.log_dir / f"serve-{self.port}-{self.n_starts}.log").open("w")
         self.proc = subprocess.Popen(

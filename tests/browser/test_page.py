@@ -175,12 +175,17 @@ def test_two_page_call_through_rooms(serve, new_page):
 
 
 def test_page_resumes_after_the_server_restarts(tmp_path, new_page):
+    """As deployed: API keys and an Origin allow-list (the service's own page always works)."""
     from service.fap.fba import decode
 
-    s = Serve(tmp_path)
+    s = Serve(tmp_path, FACETRACK_API_KEYS="k-browser", FACETRACK_ALLOWED_ORIGINS="https://example.com")
     s.start()
     try:
-        page = new_page(s.url + "/?autostart=1&mode=lossless")
+        wrong = new_page(s.url + "/?autostart=1&key=nope")
+        wait_for(wrong, "facetrack.errors.some((e) => e.includes('4001'))", 30,
+                 "a wrong API key to be refused with 4001")
+        wrong.close()
+        page = new_page(s.url + "/?autostart=1&mode=lossless&key=k-browser")
         wait_for(page, "facetrack.status === 'tracking' && facetrack.far.nDrawn > 20", 60,
                  "tracking before the restart")
         before = page.evaluate("facetrack.nReplies")
@@ -195,6 +200,7 @@ def test_page_resumes_after_the_server_restarts(tmp_path, new_page):
         errs = page.evaluate("facetrack.errors")
         assert not [e for e in errs if "fba" in e.lower()], errs
         shot(page, "body", "after_restart")
+        assert page.evaluate("facetrack.session.hello.api_key") == "k-browser"
         # the FBA stream spans both servers and stays one valid stream
         data, n_planes = fba_from_page(page)
         assert len(decode(data)) == n_planes
