@@ -148,16 +148,22 @@ def profile(model, frames, jpgs, n_rounds: int = 3) -> dict[str, float]:
                                                                           th[:N_POSE])),
         "orientation_maps": timed(lambda k, th: features.orientation_maps(frames_grey[k][0],
                                                                           spec)),
-        "one stage: extract (project + sample) on given maps": timed(
+        "one stage (numpy path): extract (project + sample) on given maps": timed(
             lambda k, th: sdm.extract(greys[k], lg, spec, th, (maps[k], frames_grey[k][1]))),
-        "one stage: matrix-vector update": timed(
+        "one stage (numpy path): matrix-vector update": timed(
             lambda k, th: sdm.cascade_step(stages[0], sdm.extract(
                 greys[k], lg, spec, th, (maps[k], frames_grey[k][1]))[0])) ,
         "run_cascade (all stages, incl. frame and maps)": timed(
             lambda k, th: sdm.run_cascade(greys[k], lg, spec, stages, th, fixed_su=fixed)),
     }
-    out["one stage: matrix-vector update"] -= out[
-        "one stage: extract (project + sample) on given maps"]
+    out["one stage (numpy path): matrix-vector update"] -= out[
+        "one stage (numpy path): extract (project + sample) on given maps"]
+    if hasattr(sdm, "_cascade"):  # the compiled per-frame path (every stage in one call)
+        st = sdm._stacked(stages)
+        out["compiled cascade on given maps (all stages)"] = timed(lambda k, th: sdm._cascade(
+            maps[k], frames_grey[k][1], th, lg._flat_mean, lg._flat_basis, st.weights_t,
+            st.offsets, spec.cell_offsets_first, spec.cell, spec.grid, np.float32(spec.clip),
+            *((SU.start, SU.stop) if fixed else (0, 0))))
     phi = sdm.run_cascade(greys[starts[0][0]], lg, spec, stages, starts[0][1])[1]
     out["fit quality"] = timed(lambda k, th: model.quality.predict(phi))
     out["result (113 vertices, 68 read-out points)"] = timed(
