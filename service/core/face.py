@@ -11,14 +11,16 @@ the 14 shape units of the file (static per person), ``au`` the seven tracked act
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from .candide import TRACKED_AU_ROWS, Wireframe, rotation_matrix
 
-__all__ = ["FaceGeometry", "N_POSE", "N_SU", "N_AU", "N_PARAMS", "SU", "AU", "POSE"]
+__all__ = ["FaceGeometry", "N_POSE", "N_SU", "N_AU", "N_PARAMS", "SU", "AU", "POSE", "read_out"]
 
 N_POSE = 6
 N_SU = 14
@@ -113,3 +115,35 @@ def project_points(v: NDArray[np.float64], pose: NDArray[np.float64]) -> NDArray
     # image x = s (R v)_x + tx, image y = -s (R v)_y + ty (y down), in one product
     a = rot[:2].T * np.array([s, -s])
     return v @ a + np.array([tx, ty])
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def read_out(th, flat_mean, flat_basis, anchors, offsets):  # noqa: D417
+    """Vertices ``(N, 3)``, their projection ``(N, 2)`` and the markup head's points ``(P, 2)``.
+
+    As ``FaceGeometry.vertices`` (the same BLAS product), ``project_points`` and
+    ``MarkupHead.points`` (anchor vertex plus offset), in one call.
+    """
+    verts = (flat_mean + np.dot(flat_basis, th[N_POSE:])).reshape(-1, 3)
+    rx, ry, rz, tx, ty, s = th[0], th[1], th[2], th[3], th[4], th[5]
+    cx, sx = math.cos(rx), math.sin(rx)
+    cy, sy = math.cos(ry), math.sin(ry)
+    cz, sz = math.cos(rz), math.sin(rz)
+    # rows 0 and 1 of Rz Ry Rx, scaled (image y points down)
+    a00, a01, a02 = cz * cy * s, (cz * sy * sx - sz * cx) * s, (cz * sy * cx + sz * sx) * s
+    a10, a11, a12 = sz * cy * -s, (sz * sy * sx + cz * cx) * -s, (sz * sy * cx - cz * sx) * -s
+    n = verts.shape[0]
+    pts = np.empty((n, 2))
+    for i in range(n):
+        v0, v1, v2 = verts[i, 0], verts[i, 1], verts[i, 2]
+        pts[i, 0] = v0 * a00 + v1 * a01 + v2 * a02 + tx
+        pts[i, 1] = v0 * a10 + v1 * a11 + v2 * a12 + ty
+    lms = np.empty((anchors.shape[0], 2))
+    for j in range(anchors.shape[0]):
+        i = anchors[j]
+        v0 = verts[i, 0] + offsets[j, 0]
+        v1 = verts[i, 1] + offsets[j, 1]
+        v2 = verts[i, 2] + offsets[j, 2]
+        lms[j, 0] = v0 * a00 + v1 * a01 + v2 * a02 + tx
+        lms[j, 1] = v0 * a10 + v1 * a11 + v2 * a12 + ty
+    return verts, pts, lms

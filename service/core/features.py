@@ -546,7 +546,28 @@ def normalise_rows(desc: NDArray[np.float32], clip: np.float32) -> None:
 
 
 def warm_up(spec: FrameSpec | None = None) -> None:
-    """Compile (first run on a machine, about 3 s) or load the cached kernels now."""
+    """Compile (first run on a machine, a few seconds) or load the cached kernels now.
+
+    Every per-frame kernel: these of the features, the compiled cascade (``sdm``) and the
+    read-out (``face.read_out``), called with arrays typed as a loaded model's (read-only
+    weights and geometry), so the first frame of a session does not compile or load any.
+    """
     spec = spec or FrameSpec()
     maps = orientation_maps(np.zeros((spec.size, spec.size), np.float32), spec)
     sample_descriptors(maps, spec, np.full((1, 2), spec.size / 2.0))
+    from . import face, sdm  # here, not at import: they import this module
+
+    def ro(a: NDArray) -> NDArray:
+        a = np.ascontiguousarray(a)
+        a.setflags(write=False)
+        return a
+
+    n_par, k = 27, 2
+    th = np.zeros(n_par)
+    th[5] = 50.0
+    sdm._cascade(maps, np.eye(2, 3), th, ro(np.zeros(3 * k)), ro(np.zeros((3 * k, n_par - 6))),
+                 ro(np.zeros((1, n_par, k * spec.desc_len), np.float32)),
+                 ro(np.zeros((1, n_par), np.float32)), spec.cell_offsets_first, spec.cell,
+                 spec.grid, np.float32(spec.clip), 0, 0)
+    face.read_out(th, ro(np.zeros(3 * k)), ro(np.zeros((3 * k, n_par - 6))),
+                  ro(np.zeros(1, np.int64)), ro(np.zeros((1, 3))))

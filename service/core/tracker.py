@@ -17,10 +17,9 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
-from .face import AU, N_POSE, SU, project_points
+from .face import AU, N_POSE, SU, project_points, read_out
 from .model import ActiveModel
 from .sdm import run_cascade
 from .types import Box, Pose, TrackResult, TrackStatus
@@ -497,43 +496,11 @@ class Tracker:
             verts = g.vertices(th[SU], th[AU])
             pts, lms = project_points(verts, th[:N_POSE]), np.zeros((0, 2))
         else:  # the read-out points are anchor vertices plus offsets: one compiled call
-            verts, pts, lms = _read_out(th, g._flat_mean, g._flat_basis,  # type: ignore[attr-defined]
-                                        head.anchors, head.offsets)
+            verts, pts, lms = read_out(th, g._flat_mean, g._flat_basis,  # type: ignore[attr-defined]
+                                       head.anchors, head.offsets)
         return TrackResult(status=status, timestamp_ms=ts, pose=Pose.from_array(th[:N_POSE]),
                            action_units=th[AU] - self._au0, shape_units=th[SU].copy(),
                            points=pts,
                            vertices=verts, landmarks=lms, error=float(err),
                            n_iters=int(n_iters),
                            converged=bool(err <= self.error_threshold), ms=ms)
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _read_out(th, flat_mean, flat_basis, anchors, offsets):
-    """Vertices ``(N, 3)``, their projection ``(N, 2)`` and the markup head's points ``(P, 2)``.
-
-    As ``FaceGeometry.vertices`` (the same BLAS product), ``project_points`` and
-    ``MarkupHead.points`` (anchor vertex plus offset), in one call.
-    """
-    verts = (flat_mean + np.dot(flat_basis, th[N_POSE:])).reshape(-1, 3)
-    rx, ry, rz, tx, ty, s = th[0], th[1], th[2], th[3], th[4], th[5]
-    cx, sx = math.cos(rx), math.sin(rx)
-    cy, sy = math.cos(ry), math.sin(ry)
-    cz, sz = math.cos(rz), math.sin(rz)
-    # rows 0 and 1 of Rz Ry Rx, scaled (image y points down)
-    a00, a01, a02 = cz * cy * s, (cz * sy * sx - sz * cx) * s, (cz * sy * cx + sz * sx) * s
-    a10, a11, a12 = sz * cy * -s, (sz * sy * sx + cz * cx) * -s, (sz * sy * cx - cz * sx) * -s
-    n = verts.shape[0]
-    pts = np.empty((n, 2))
-    for i in range(n):
-        v0, v1, v2 = verts[i, 0], verts[i, 1], verts[i, 2]
-        pts[i, 0] = v0 * a00 + v1 * a01 + v2 * a02 + tx
-        pts[i, 1] = v0 * a10 + v1 * a11 + v2 * a12 + ty
-    lms = np.empty((anchors.shape[0], 2))
-    for j in range(anchors.shape[0]):
-        i = anchors[j]
-        v0 = verts[i, 0] + offsets[j, 0]
-        v1 = verts[i, 1] + offsets[j, 1]
-        v2 = verts[i, 2] + offsets[j, 2]
-        lms[j, 0] = v0 * a00 + v1 * a01 + v2 * a02 + tx
-        lms[j, 1] = v0 * a10 + v1 * a11 + v2 * a12 + ty
-    return verts, pts, lms
