@@ -1,0 +1,335 @@
+"""Held-out accuracy: our models against dlib on faces no model was trained on (issue 10).
+
+The evaluation faces are ``annotations.iter_heldout``: the 300-W test set (indoor 233,
+outdoor 178 of 600; the standard 300-W benchmark, which is *not* in dlib's 300-W training
+archive) and LFPW's test set (224; in dlib's archive, so optimistic for dlib). No facetrack
+model trains on them (``iter_dataset`` leaves them out, and LFPW training crops of the same
+photo as a test crop too). Several models (e.g. the previous default and the new one) and
+dlib run on the same faces, from the same start box, in one run.
+
+- Stills: the OpenCV Haar box with the best IoU against the truth's landmark box (< 0.3: a
+  detector miss, not scored). Ours: ``Tracker._best_detection`` with that box (three start
+  sizes, a refine pass: what ``Tracker.detect`` does), scored whether or not the fit-quality
+  check accepts it ("rejected" is counted). dlib: ``shape_predictor_68`` from the same box
+  and from its own HOG box.
+- Errors over the outer-eye-corner distance (iBUG 36-45), 68 points; inner-49 (no jaw, no
+  inner-mouth corners); **offset-free**: each point's residual in the face's own axes (the
+  truth's eye line) minus that point's mean residual over the set, so a constant convention
+  difference between markups does not count; per-point means; failures > 0.1.
+- Fit-quality estimate: Spearman (and Pearson) rank correlation of ``error`` with the true
+  68-point error over the faces, all and converged (< 0.1) only.
+- Synthetic video from held-out 300-W stills (``synth.synthetic_sequence``): ours
+  (``Tracker.track``, own finder), dlib from the previous frame's landmarks (start: its HOG
+  box); jitter = median over frames of the mean over the 68 points of |r_k - (r_{k-1} +
+  r_{k+1})/2|, r = (prediction - truth) / IOD; offset-free per sequence.
+
+Run::
+
+    .venv/bin/python bench/eval_heldout.py --models old=models/baseline_main.npz \\
+        new=models/default.npz --out out/heldout.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from bench_peers import INNER49, Peer, ltrb  # noqa: E402
+
+from service import settings  # noqa: E402
+from service.core.annotations import iter_heldout  # noqa: E402
+from service.core.detect import box_iou, detect_cascade, landmark_box  # noqa: E402
+from service.core.model import load_model  # noqa: E402
+from service.core.tracker import Tracker  # noqa: E402
+
+FAIL = 0.1
+REGIONS = {"jaw": range(0, 17), "brows": range(17, 27), "nose": range(27, 36),
+           "eyes": range(36, 48), "mouth_outer": range(48, 60), "mouth_inner": range(60, 68)}
+
+
+def log(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+def aligned_residual(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """(68, 2) residual over the IOD in the face's axes (x along the truth's eye line)."""
+    e = truth[45] - truth[36]
+    iod = float(np.linalg.norm(e))
+    u = e / iod
+    v = np.array([-u[1], u[0]])
+    r = (pred - truth) / iod
+    return np.stack([r @ u, r @ v], axis=1)
+
+
+def spearman(a, b) -> float:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if len(a) < 3:
+        return float("nan")
+    ra = np.argsort(np.argsort(a)).astype(float)
+    rb = np.argsort(np.argsort(b)).astype(float)
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def summarise(res: np.ndarray, est: np.ndarray | None = None) -> dict:
+    """Metrics of residuals ``(n, 68, 2)`` (aligned, IOD units); NaN rows = no result."""
+    ok = np.all(np.isfinite(res), axis=(1, 2))
+    r = res[ok]
+    d = np.linalg.norm(r, axis=2)  # (n, 68)
+    e = d.mean(1)
+    off = r - r.mean(0, keepdims=True)
+    out = {
+        "n": int(len(res)), "no_result": int((~ok).sum()),
+        "mean": float(e.mean()), "median": float(np.median(e)),
+        "fail": float((np.sum(e > FAIL) + (~ok).sum()) / len(res)),
+        "inner49": float(d[:, INNER49].mean()),
+        "offset_free": float(np.linalg.norm(off, axis=2).mean()),
+        "per_point": d.mean(0).round(4).tolist(),
+        "regions": {k: float(d[:, list(v)].mean()) for k, v in REGIONS.items()},
+    }
+    if est is not None:
+        es = est[ok]
+        fin = np.isfinite(es)
+        conv = fin & (e < FAIL)
+        out["spearman_all"] = spearman(es[fin], e[fin])
+        out["spearman_converged"] = spearman(es[conv], e[conv])
+        out["pearson_converged"] = float(np.corrcoef(es[conv], e[conv])[0, 1])
+    return out
+
+
+def eval_stills(models: dict, anns, peer, limit: int | None) -> dict:
+    per: dict[str, list] = {k: [] for k in [*models, "dlib_haar", "dlib_hog"]}
+    est: dict[str, list] = {k: [] for k in models}
+    acc: dict[str, list] = {k: [] for k in models}
+    ms: dict[str, list] = {k: [] for k in per}
+    src, n_miss = [], {}
+    nan = np.full((68, 2), np.nan)
+    sel = anns
+    if limit:
+        by: dict[str, list] = {}
+        for a in anns:
+            by.setdefault(a.source, []).append(a)
+        sel = [a for v in by.values() for a in v[:limit]]
+    for k, a in enumerate(sel):
+        img = cv2.imread(str(a.image_path), cv2.IMREAD_COLOR)
+        tb = landmark_box(a.points)
+        best = max(detect_cascade(img), key=lambda b: box_iou(b, tb), default=None)
+        if best is None or box_iou(best, tb) < 0.3:
+            n_miss[a.source] = n_miss.get(a.source, 0) + 1
+            continue
+        src.append(a.source)
+        for name, m in models.items():
+            tr = Tracker(m, finder=lambda im, ts, b=best: [b])
+            t0 = time.perf_counter()
+            c = tr._best_detection(img, 0)
+            ms[name].append((time.perf_counter() - t0) * 1e3)
+            if c is None:
+                per[name].append(nan)
+                est[name].append(np.nan)
+                acc[name].append(False)
+                continue
+            p = m.heads["ibug68"].points(m.geom, c.theta)
+            per[name].append(aligned_residual(p, a.points))
+            est[name].append(c.error)
+            acc[name].append(bool(c.error <= tr.error_threshold))
+        peer.image(img)
+        p, t = peer.predict(ltrb(best))
+        per["dlib_haar"].append(aligned_residual(p, a.points))
+        ms["dlib_haar"].append(t)
+        boxes, _ = peer.hog(0, 640)
+        from bench_peers import _box_from_ltrb
+
+        hb = [_box_from_ltrb(b) for b in boxes]
+        hbest = max(hb, key=lambda b: box_iou(b, tb), default=None)
+        if hbest is None or box_iou(hbest, tb) < 0.3:
+            per["dlib_hog"].append(nan)
+        else:
+            p, t = peer.predict(ltrb(hbest))
+            per["dlib_hog"].append(aligned_residual(p, a.points))
+            ms["dlib_hog"].append(t)
+        if (k + 1) % 100 == 0:
+            log(f"stills {k + 1}/{len(sel)}")
+    src = np.array(src)
+    out: dict = {"detector_misses": n_miss, "sets": {}}
+    groups = {"300-W test (indoor+outdoor)": ("300w_indoor", "300w_outdoor"),
+              "LFPW test": ("lfpw_test",), "all held-out": ("300w_indoor", "300w_outdoor",
+                                                           "lfpw_test")}
+    for g, srcs in groups.items():
+        keep = np.isin(src, srcs)
+        both = keep & np.all(np.isfinite(np.stack(per["dlib_hog"])), axis=(1, 2))
+        rows = {}
+        for name, lst in per.items():
+            arr = np.stack(lst)
+            e = np.array(est[name]) if name in est else None
+            rows[name] = summarise(arr[keep], None if e is None else e[keep])
+            rows[name]["same_faces_as_hog"] = summarise(arr[both])["mean"]
+            rows[name]["ms"] = float(np.median(ms[name])) if ms[name] else None
+            if name in acc:
+                rows[name]["rejected"] = int(np.sum(~np.array(acc[name])[keep]))
+        out["sets"][g] = rows
+    return out
+
+
+def eval_synth(models: dict, anns, peer, n_seq: int, n_frames: int, rng) -> dict:
+    from service.core.adaptations import fit_dataset
+    from service.core.synth import synthetic_sequence
+
+    data = settings.data_dir()
+    pool = [a for a in anns if a.source.startswith("300w")]
+    pick = rng.choice(len(pool), size=min(3 * n_seq, len(pool)), replace=False)
+    accepted, _ = fit_dataset(data, data / "candide3" / "candide3.wfm", n_workers=1,
+                              anns=[pool[i] for i in pick])
+    stills = accepted[:n_seq]
+    meths = [*models, "dlib_prev"]
+    res = {m: np.full((len(stills), n_frames, 68, 2), np.nan) for m in meths}
+    est = {m: np.full((len(stills), n_frames), np.nan) for m in models}
+    ms = {m: [] for m in meths}
+    rel = (0.0, -0.085, 1.03, 1.03)  # dlib HOG box vs landmark box (bench_peers, stills)
+    for si, ad in enumerate(stills):
+        img = cv2.imread(str(ad.ann.image_path), cv2.IMREAD_COLOR)
+        trs = {n: Tracker(m) for n, m in models.items()}
+        prev = None
+        for k, fr in enumerate(synthetic_sequence(img, ad.ann.points, ad.theta,
+                                                  np.random.default_rng(1000 + si),
+                                                  n_frames=n_frames)):
+            for n, tr in trs.items():
+                t0 = time.perf_counter()
+                r = tr.track(fr.image, fr.timestamp_ms)
+                ms[n].append((time.perf_counter() - t0) * 1e3)
+                if r.has_face:
+                    res[n][si, k] = aligned_residual(r.landmarks, fr.points)
+                    est[n][si, k] = r.error
+            peer.image(fr.image)
+            if prev is None:
+                hb, _ = peer.hog(0)
+                box = hb[0] if hb else None
+            else:
+                lb = landmark_box(prev)
+                cx, cy = lb.x + rel[0] * lb.width, lb.y + rel[1] * lb.width
+                w, h = rel[2] * lb.width, rel[3] * lb.width
+                box = (cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2)
+            if box is not None:
+                p, t = peer.predict(box)
+                ms["dlib_prev"].append(t)
+                res["dlib_prev"][si, k] = aligned_residual(p, fr.points)
+                prev = p
+        log(f"synth {si + 1}/{len(stills)}: " + ", ".join(
+            f"{m} {np.nanmedian(np.linalg.norm(res[m][si], axis=2).mean(1)):.3f}"
+            for m in meths))
+    out: dict = {"n_sequences": len(stills), "n_frames": n_frames,
+                 "stills": [ad.ann.image_path.name for ad in stills]}
+    for m in meths:
+        r = res[m]
+        d = np.linalg.norm(r, axis=3)  # (S, F, 68)
+        e = d.mean(2)
+        fin = np.isfinite(e)
+        off = r - np.nanmean(r, axis=1, keepdims=True)  # per sequence (one person)
+        j = np.linalg.norm(r[:, 1:-1] - (r[:, :-2] + r[:, 2:]) / 2, axis=3).mean(2)
+        row = {
+            "mean": float(e[fin].mean()), "median": float(np.median(e[fin])),
+            "fail": float(np.mean(~(e <= FAIL))),
+            "offset_free": float(np.nanmean(np.linalg.norm(off, axis=3))),
+            "inner49": float(np.nanmean(d[:, :, INNER49])),
+            "jitter": float(np.nanmedian(j)),
+            "seq_failed_at_end": int(np.sum(~(e[:, -1] <= FAIL))),
+            "ms": float(np.median(ms[m])) if ms[m] else None,
+            "per_point": np.nanmean(d.reshape(-1, 68), axis=0).round(4).tolist(),
+        }
+        if m in est:
+            es = est[m]
+            ok = fin & np.isfinite(es)
+            conv = ok & (e < FAIL)
+            row["spearman_all"] = spearman(es[ok], e[ok])
+            row["spearman_converged"] = spearman(es[conv], e[conv])
+        out[m] = row
+    return out
+
+
+def tables(res: dict) -> str:
+    lines = []
+    for g, rows in res["stills"]["sets"].items():
+        lines += [f"\n**{g}** (Haar start box; detector misses: "
+                  f"{res['stills']['detector_misses']})\n",
+                  "| method | n | mean | median | offset-free | inner-49 | fail >0.1 | "
+                  "no result / rejected | same faces as dlib-HOG: mean | Spearman(error est., "
+                  "true) all / converged | ms/face |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for name, r in rows.items():
+            sp = (f"{r['spearman_all']:.2f} / {r['spearman_converged']:.2f}"
+                  if "spearman_all" in r else "-")
+            rej = f"{r['no_result']} / {r.get('rejected', '-')}"
+            ms = f"{r['ms']:.1f}" if r.get("ms") is not None else "-"
+            lines.append(f"| {name} | {r['n']} | {r['mean']:.4f} | {r['median']:.4f} | "
+                         f"{r['offset_free']:.4f} | {r['inner49']:.4f} | {r['fail']:.3f} | {rej}"
+                         f" | {r['same_faces_as_hog']:.4f} | {sp} | {ms} |")
+        lines += ["", "| method | " + " | ".join(REGIONS) + " |",
+                  "|---|" + "---|" * len(REGIONS)]
+        for name, r in rows.items():
+            lines.append(f"| {name} | " + " | ".join(f"{r['regions'][k]:.4f}" for k in REGIONS)
+                         + " |")
+    if res.get("synth"):
+        s = res["synth"]
+        lines += [f"\n**Synthetic video** ({s['n_sequences']} held-out 300-W stills x "
+                  f"{s['n_frames']} frames)\n",
+                  "| method | mean | median | offset-free | inner-49 | fail >0.1 | jitter | "
+                  "failed at end | Spearman all / converged | ms/frame |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
+        for m, r in s.items():
+            if not isinstance(r, dict):
+                continue
+            sp = (f"{r['spearman_all']:.2f} / {r['spearman_converged']:.2f}"
+                  if "spearman_all" in r else "-")
+            lines.append(f"| {m} | {r['mean']:.4f} | {r['median']:.4f} | {r['offset_free']:.4f}"
+                         f" | {r['inner49']:.4f} | {r['fail']:.3f} | {r['jitter']:.4f} | "
+                         f"{r['seq_failed_at_end']}/{s['n_sequences']} | {sp} | {r['ms']:.2f} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--models", nargs="+", default=[f"current={settings.default_model_path()}"],
+                    help="name=path.npz ...")
+    ap.add_argument("--limit", type=int, default=None, help="first N faces of each set")
+    ap.add_argument("--n-synth", type=int, default=8)
+    ap.add_argument("--n-frames", type=int, default=150)
+    ap.add_argument("--out", type=Path, default=ROOT / "out" / "heldout.json")
+    ap.add_argument("--tables-from", type=Path, default=None)
+    args = ap.parse_args(argv)
+    if args.tables_from:
+        print(tables(json.loads(args.tables_from.read_text())))
+        return 0
+    cv2.setNumThreads(1)
+    models = {}
+    for spec in args.models:
+        name, path = spec.split("=", 1)
+        models[name] = load_model(Path(path))
+    anns = list(iter_heldout(settings.data_dir()))
+    log(f"{len(anns)} held-out faces; models {list(models)}")
+    peer = Peer()
+    t0 = time.perf_counter()
+    res = {"command": " ".join(sys.argv), "peer": peer.info,
+           "models": {n: m.info.get("data_hash") for n, m in models.items()}}
+    res["stills"] = eval_stills(models, anns, peer, args.limit)
+    log(f"stills done in {time.perf_counter() - t0:.0f} s")
+    if args.n_synth:
+        res["synth"] = eval_synth(models, anns, peer, args.n_synth, args.n_frames,
+                                  np.random.default_rng(0))
+    peer.close()
+    log(f"done in {time.perf_counter() - t0:.0f} s")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(res, indent=1))
+    print(tables(res))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
