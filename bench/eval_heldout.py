@@ -50,7 +50,7 @@ from service import settings  # noqa: E402
 from service.core.annotations import iter_heldout  # noqa: E402
 from service.core.detect import box_iou, detect_cascade, landmark_box  # noqa: E402
 from service.core.model import load_model  # noqa: E402
-from service.core.tracker import Tracker  # noqa: E402
+from service.core.tracker import Tracker, TrackerOptions  # noqa: E402
 
 FAIL = 0.1
 REGIONS = {"jaw": range(0, 17), "brows": range(17, 27), "nose": range(27, 36),
@@ -127,8 +127,8 @@ def eval_stills(models: dict, anns, peer, limit: int | None) -> dict:
             n_miss[a.source] = n_miss.get(a.source, 0) + 1
             continue
         src.append(a.source)
-        for name, m in models.items():
-            tr = Tracker(m, finder=lambda im, ts, b=best: [b])
+        for name, (m, opt) in models.items():
+            tr = Tracker(m, opt, finder=lambda im, ts, b=best: [b])
             t0 = time.perf_counter()
             c = tr._best_detection(img, 0)
             ms[name].append((time.perf_counter() - t0) * 1e3)
@@ -137,7 +137,8 @@ def eval_stills(models: dict, anns, peer, limit: int | None) -> dict:
                 est[name].append(np.nan)
                 acc[name].append(False)
                 continue
-            p = m.heads["ibug68"].points(m.geom, c.theta)
+            p = c.landmarks if c.landmarks is not None else m.heads["ibug68"].points(m.geom,
+                                                                                     c.theta)
             per[name].append(aligned_residual(p, a.points))
             est[name].append(c.error)
             acc[name].append(bool(c.error <= tr.error_threshold))
@@ -196,7 +197,7 @@ def eval_synth(models: dict, anns, peer, n_seq: int, n_frames: int, rng) -> dict
     rel = (0.0, -0.085, 1.03, 1.03)  # dlib HOG box vs landmark box (bench_peers, stills)
     for si, ad in enumerate(stills):
         img = cv2.imread(str(ad.ann.image_path), cv2.IMREAD_COLOR)
-        trs = {n: Tracker(m) for n, m in models.items()}
+        trs = {n: Tracker(m, opt) for n, (m, opt) in models.items()}
         prev = None
         for k, fr in enumerate(synthetic_sequence(img, ad.ann.points, ad.theta,
                                                   np.random.default_rng(1000 + si),
@@ -297,7 +298,7 @@ def tables(res: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", nargs="+", default=[f"current={settings.default_model_path()}"],
-                    help="name=path.npz ...")
+                    help="name=path.npz[:norefine] ...")
     ap.add_argument("--limit", type=int, default=None, help="first N faces of each set")
     ap.add_argument("--n-synth", type=int, default=8)
     ap.add_argument("--n-frames", type=int, default=150)
@@ -311,13 +312,16 @@ def main(argv=None) -> int:
     models = {}
     for spec in args.models:
         name, path = spec.split("=", 1)
-        models[name] = load_model(Path(path))
+        path, _, flag = path.partition(":")
+        m = load_model(Path(path), accept_older=True)
+        # norefine: the same model reporting the unrefined read-out (ablation)
+        models[name] = (m, TrackerOptions(refine_landmarks=flag != "norefine"))
     anns = list(iter_heldout(settings.data_dir()))
     log(f"{len(anns)} held-out faces; models {list(models)}")
     peer = Peer()
     t0 = time.perf_counter()
     res = {"command": " ".join(sys.argv), "peer": peer.info,
-           "models": {n: m.info.get("data_hash") for n, m in models.items()}}
+           "models": {n: m.info.get("data_hash") for n, (m, _) in models.items()}}
     res["stills"] = eval_stills(models, anns, peer, args.limit)
     log(f"stills done in {time.perf_counter() - t0:.0f} s")
     if args.n_synth:

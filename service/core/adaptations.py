@@ -30,6 +30,8 @@ __all__ = [
     "make_crops",
     "mirror_permutation",
     "mirror_theta",
+    "degrade",
+    "IBUG68_MIRROR",
     "MAX_FIT_RESIDUAL",
 ]
 
@@ -79,6 +81,15 @@ class Crop:
     iod: float
     person: str
     mirrored: bool
+    points: NDArray[np.float64] | None = None  # the whole markup, crop pixels (iBUG-68 only)
+
+
+#: iBUG-68 point of the mirrored face: point ``i`` of the flipped image is ``IBUG68_MIRROR[i]``.
+IBUG68_MIRROR = np.array(
+    list(range(16, -1, -1)) + list(range(26, 16, -1)) + [27, 28, 29, 30, 35, 34, 33, 32, 31]
+    + [45, 44, 43, 42, 47, 46, 39, 38, 37, 36, 41, 40]
+    + [54, 53, 52, 51, 50, 49, 48, 59, 58, 57, 56, 55]
+    + [64, 63, 62, 61, 60, 67, 66, 65], dtype=np.int64)
 
 
 def _fit_one(args: tuple[Annotated, str]) -> tuple[NDArray[np.float64] | None, float, str]:
@@ -235,12 +246,20 @@ def make_crops(
         t_c = np.stack([(t[:, 0] - x0 + 0.5) * kx - 0.5, (t[:, 1] - y0 + 0.5) * ky - 0.5], 1)
         iod = ad.ann.iod * (kx + ky) / 2
         roi = np.ascontiguousarray(roi)
-        crops.append(Crop(roi, th_c, t_c, v, wts, iod, ad.ann.person, False))
+        pts = None
+        if ad.ann.points.shape[0] == 68:
+            q = ad.ann.points
+            pts = np.stack([(q[:, 0] - x0 + 0.5) * kx - 0.5, (q[:, 1] - y0 + 0.5) * ky - 0.5], 1)
+        crops.append(Crop(roi, th_c, t_c, v, wts, iod, ad.ann.person, False, pts))
         if mirror_perm is not None:
             wdt = roi.shape[1]
             flipped = np.ascontiguousarray(roi[:, ::-1])
             t_m = t_c.copy()
             t_m[:, 0] = wdt - 1 - t_c[:, 0]
+            p_m = None
+            if pts is not None:
+                p_m = pts[IBUG68_MIRROR].copy()
+                p_m[:, 0] = wdt - 1 - p_m[:, 0]
             crops.append(
                 Crop(
                     flipped,
@@ -251,9 +270,43 @@ def make_crops(
                     iod,
                     ad.ann.person,
                     True,
+                    p_m,
                 )
             )
     return crops
+
+
+def degrade(image: NDArray[np.uint8], rng: np.random.Generator) -> NDArray[np.uint8]:
+    """The image as a video-phone camera might deliver it (a random degradation).
+
+    One or two of: defocus or motion blur, low light (gain, gamma, sensor noise), JPEG
+    compression.
+    """
+    out = image
+    kinds = rng.choice(4, size=int(rng.integers(1, 3)), replace=False)
+    for kind in sorted(kinds):
+        if kind == 0:  # defocus
+            out = cv2.GaussianBlur(out, (0, 0), float(rng.uniform(0.6, 1.6)))
+        elif kind == 1:  # motion blur, a short line kernel at a random angle
+            n = int(rng.integers(3, 8))
+            ker = np.zeros((n, n), np.float32)
+            ker[n // 2, :] = 1.0 / n
+            rot = cv2.getRotationMatrix2D(((n - 1) / 2, (n - 1) / 2), float(rng.uniform(0, 180)),
+                                          1.0)
+            ker = cv2.warpAffine(ker, rot, (n, n))
+            ker /= max(float(ker.sum()), 1e-6)
+            out = cv2.filter2D(out, -1, ker)
+        elif kind == 2:  # low light: dark, flat, noisy
+            f = out.astype(np.float32) / 255.0
+            f = np.power(f, float(rng.uniform(0.8, 1.5))) * float(rng.uniform(0.25, 0.7))
+            f = f * 255.0 + rng.normal(0, rng.uniform(2.0, 7.0), f.shape).astype(np.float32)
+            out = np.clip(f, 0, 255).astype(np.uint8)
+        else:  # JPEG artefacts
+            q = int(rng.integers(15, 60))
+            ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, q])
+            if ok:
+                out = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    return np.ascontiguousarray(out)
 
 
 def mean_shape(adaptations: Sequence[Adaptation]) -> NDArray[np.float64]:

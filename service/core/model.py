@@ -14,6 +14,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +41,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-MODEL_FORMAT = 2
+MODEL_FORMAT = 3
 DEFAULT_MODEL_NAME = settings.DEFAULT_MODEL_NAME
 
 
@@ -56,15 +57,35 @@ def _ro(a: NDArray) -> NDArray:
 
 @dataclass(frozen=True)
 class QualityModel:
-    """Linear estimate of the landmark error (fraction of IOD) from the final features."""
+    """Linear estimate of the landmark error (fraction of IOD) from the final features.
+
+    With ``log_target`` the regression predicts the logarithm of the 68-point markup error
+    and :meth:`predict` returns its exponential. ``n_extra`` trailing inputs are the lengths
+    of the landmark refinement's corrections (frame pixels), one per markup point.
+    """
 
     mu: NDArray[np.float32]
     weights: NDArray[np.float32]
     bias: float
+    log_target: bool = False
+    n_extra: int = 0
 
-    def predict(self, phi: NDArray[np.float32]) -> float:
-        """Predicted landmark error of the features ``phi`` (D,), at least 0."""
-        return max(0.0, float((phi - self.mu) @ self.weights + self.bias))
+    @cached_property
+    def _split(self) -> tuple[NDArray[np.float32], NDArray[np.float32], float]:
+        d = len(self.weights) - self.n_extra
+        off = float(self.bias - self.mu.astype(np.float64) @ self.weights.astype(np.float64))
+        return (np.ascontiguousarray(self.weights[:d]), np.ascontiguousarray(self.weights[d:]),
+                off)
+
+    def predict(self, phi: NDArray[np.float32], extra: NDArray | None = None) -> float:
+        """Predicted landmark error of the features ``phi`` (D,) (and ``extra``), >= 0."""
+        w_phi, w_extra, off = self._split
+        v = float(phi @ w_phi) + off
+        if self.n_extra:
+            v += float(np.asarray(extra, np.float32) @ w_extra)
+        if self.log_target:
+            return float(np.exp(min(v, 5.0)))
+        return max(0.0, v)
 
 
 @dataclass(frozen=True)
@@ -98,6 +119,8 @@ class ActiveModel:
         The paper's active model (``"grey"`` and ``"rgb"``) when built.
     heads : dict of str to MarkupHead
         Read-outs of the face as a landmark markup (``"ibug68"``, ``"imm58"``).
+    refiner : LandmarkRefiner or None
+        Local correction of the iBUG-68 read-out (``refine.py``).
     skin : SkinModel or None
         The skin-colour model of the face finder (``detect.load_skin_model``), attached by
         :func:`load_model`.
@@ -118,6 +141,7 @@ class ActiveModel:
     paper: object | None = None
     heads: dict = field(default_factory=dict)
     skin: object | None = None
+    refiner: object | None = None
 
     @property
     def lgeom(self) -> FaceGeometry:
@@ -150,6 +174,10 @@ class BuildOptions:
     paper: bool = True
     person_filter: Callable[[str], bool] | None = None  # keep only these persons (CV folds)
     fits: tuple | None = None  # precomputed (accepted, rejected) from fit_dataset
+    degrade_fraction: float = 0.5  # crops given video-phone degradations (adaptations.degrade)
+    expression_fraction: float = 0.0  # crops re-rendered with other action units, same pose
+    refine: bool = True  # train the local landmark refinement (refine.py)
+    max_images: int | None = None  # a seeded subsample of the faces (quick experiments)
 
 
 def _landmark_vertices() -> NDArray[np.int64]:
@@ -235,6 +263,10 @@ def build_model(
         [ad.ann for ad in options.fits[0]] + [a for a, _ in options.fits[1]])
     if options.person_filter is not None:
         anns = [a for a in anns if options.person_filter(a.person)]
+    if options.max_images is not None and len(anns) > options.max_images:
+        keep_idx = np.sort(np.random.default_rng(options.seed + 1).choice(
+            len(anns), options.max_images, replace=False))
+        anns = [anns[i] for i in keep_idx]
     if not anns:
         raise ValueError(f"no annotated faces under {data / 'faces'}")
 
@@ -259,17 +291,52 @@ def build_model(
     su_mean = mean_shape(accepted)
     perm = mirror_permutation(geom)
     crops = make_crops(accepted, rng=rng, mirror_perm=perm)
+    n_expr = 0
+    if options.expression_fraction > 0:
+        crops, n_expr = _expression_crops(crops, geom, au, options.expression_fraction, rng)
+    n_deg = 0
+    if options.degrade_fraction > 0:
+        from .adaptations import degrade
+
+        for i, c in enumerate(crops):
+            if rng.random() < options.degrade_fraction:
+                crops[i] = replace(c, image=degrade(c.image, rng))
+                n_deg += 1
     greys = [to_grey(c.image) for c in crops]
-    say(f"training crops: {len(crops)} (with mirrored faces)")
+    say(f"training crops: {len(crops)} (with mirrored faces; {n_expr} re-rendered with other "
+        f"action units, {n_deg} degraded)")
+    from .markup import train_markup_head
+
+    heads = {}
+    for mk in ("ibug68", "imm58"):
+        ads = [a for a in accepted if a.ann.markup.name == mk]
+        if ads:
+            heads[mk] = train_markup_head(mk, geom, [a.theta for a in ads],
+                                          [a.ann.points for a in ads])
     t1 = time.perf_counter()
     landmarks = _landmark_vertices()
+    samples: dict = {}
     stages, report, (x_final, err_final) = train_cascade(
         greys, [c.theta for c in crops], [c.person for c in crops], geom, options.spec,
         landmarks, su_mean, options.sdm, rng, eval_vertices=IBUG68.vertices, progress=say,
+        samples_out=samples,
     )
     t_sdm = time.perf_counter() - t1
-    quality, threshold = _train_quality(greys, crops, geom, options.spec, landmarks, stages,
-                                        x_final, err_final, su_mean, rng)
+    refiner, refine_report = None, None
+    head = heads.get("ibug68")
+    if options.refine and head is not None:
+        refiner, refine_report, pos = _train_refiner(crops, geom, options.spec, head, samples,
+                                                     rng)
+        say(f"landmark refinement: alpha {refine_report['alpha']}, val "
+            f"{refine_report['val_px_before']:.2f} -> {refine_report['val_px_after']:.2f} px")
+        quality, threshold, q_report = _train_quality_markup(
+            greys, crops, geom, options.spec, landmarks, stages, x_final, samples, pos, su_mean,
+            rng, head, refiner)
+    else:
+        quality, threshold = _train_quality(greys, crops, geom, options.spec, landmarks,
+                                            stages, x_final, err_final, su_mean, rng)
+        q_report = None
+    del samples
     say(f"fit-quality threshold: {threshold:.3f}")
     paper = None
     t_paper = 0.0
@@ -279,14 +346,6 @@ def build_model(
         t2 = time.perf_counter()
         paper = train_aam(crops, geom, su_mean, rng, progress=say)
         t_paper = time.perf_counter() - t2
-    from .markup import train_markup_head
-
-    heads = {}
-    for mk in ("ibug68", "imm58"):
-        ads = [a for a in accepted if a.ann.markup.name == mk]
-        if ads:
-            heads[mk] = train_markup_head(mk, geom, [a.theta for a in ads],
-                                          [a.ann.points for a in ads])
     info = {
         "format": MODEL_FORMAT,
         "n_images": len(anns),
@@ -296,6 +355,11 @@ def build_model(
         "n_crops": len(crops),
         "fit_residual_median": float(np.median([a.residual for a in accepted])),
         "sdm_report": report,
+        "refine_report": refine_report,
+        "quality_report": q_report,
+        "n_degraded": n_deg,
+        "n_expression_rendered": n_expr,
+        "sources": _count_sources(accepted),
         "seconds": {"fit": round(t_fit, 1), "sdm": round(t_sdm, 1), "paper": round(t_paper, 1),
                     "total": round(time.perf_counter() - t0, 1)},
         "data_hash": _data_hash(accepted),
@@ -320,7 +384,146 @@ def build_model(
         info=info,
         paper=paper,
         heads=heads,
+        refiner=refiner,
     )
+
+
+def _expression_crops(crops, geom, au_fits, fraction, rng):
+    """Re-render a share of the crops with changed action units and the same pose.
+
+    The mesh's texture is warped from the fitted action units to new ones
+    (``synth.render_expression``); the label is the same pose and shape with the new units.
+    So the cascade sees expressions change while the head does not move: pitch is not what
+    explains a smile. The changes are drawn per unit (each moved with probability 0.6, by
+    a normal step of 0.35) and kept within the 2nd-98th percentiles of the fits. Re-rendered
+    crops carry no markup points (the annotation does not move with the warp).
+    """
+    from .synth import render_expression
+
+    lo, hi = np.percentile(au_fits, 2, axis=0), np.percentile(au_fits, 98, axis=0)
+    n = 0
+    out = list(crops)
+    for i, c in enumerate(crops):
+        if rng.random() >= fraction:
+            continue
+        th = c.theta.copy()
+        step = rng.normal(0.0, 0.35, len(lo)) * (rng.random(len(lo)) < 0.6)
+        th[AU] = np.clip(c.theta[AU] + step, np.minimum(lo, c.theta[AU]),
+                         np.maximum(hi, c.theta[AU]))
+        img = render_expression(c.image, geom.faces, geom.project(c.theta), geom.project(th))
+        out[i] = replace(c, image=img, theta=th, points=None)
+        n += 1
+    return out, n
+
+
+def _count_sources(adaptations: list[Adaptation]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for a in adaptations:
+        out[a.ann.source] = out.get(a.ann.source, 0) + 1
+    return out
+
+
+#: Training samples (cascade starts of iBUG-68 crops) the refinement and quality models use.
+_REFINE_SAMPLES = 14000
+
+
+def _readout(head, geom, theta, frame, spec, refiner=None):
+    """iBUG-68 read-out (crop pixels) of ``theta`` and, with a refiner, its corrections."""
+    p = head.points(geom, theta)
+    if refiner is None:
+        return p, None
+    maps, aff = frame
+    return refiner.refine(maps, spec, aff, p)
+
+
+def _train_refiner(crops, geom, spec, head, samples, rng):
+    """Train the landmark refinement on the cascade's final training samples (iBUG crops)."""
+    from .features import sample_descriptors
+    from .refine import train_refiner
+
+    idx = np.array([j for j, i in enumerate(samples["img"]) if crops[i].points is not None])
+    if len(idx) > _REFINE_SAMPLES:
+        idx = np.sort(rng.choice(idx, _REFINE_SAMPLES, replace=False))
+    desc = np.empty((len(idx), 68, spec.desc_len), np.float32)
+    target = np.empty((len(idx), 68, 2))
+    for r, j in enumerate(idx):
+        c = crops[samples["img"][j]]
+        maps, aff = samples["frames"][j]
+        p = head.points(geom, samples["theta"][j])
+        lin = aff[:, :2]
+        pf = p @ lin.T + aff[:, 2]
+        desc[r] = sample_descriptors(maps, spec, pf)
+        target[r] = (c.points @ lin.T + aff[:, 2]) - pf
+    refiner, report = train_refiner(desc, target, samples["is_val"][idx])
+    return refiner, report, idx
+
+
+def _markup_error(points, crop) -> float:
+    return float(np.linalg.norm(points - crop.points, axis=1).mean() / crop.iod)
+
+
+def _train_quality_markup(greys, crops, geom, spec, landmarks, stages, x_final, samples, pos,
+                          su_mean, rng, head, refiner):
+    """Regress log(68-point markup error) from the last stage's features and corrections.
+
+    Inputs: the last stage's features and the refinement's correction lengths; far-off
+    starts (run through the cascade) are the negatives. The ridge strength maximises the
+    rank correlation with the true error on the converged
+    fits (< 0.1) of the validation people.
+    """
+    from .sdm import run_cascade
+
+    n_pts = refiner.weights.shape[0]
+    rows, ys, val = [], [], []
+    for j in pos:
+        c = crops[samples["img"][j]]
+        p, df = _readout(head, geom, samples["theta"][j], samples["frames"][j], spec, refiner)
+        rows.append(np.concatenate([x_final[j], np.linalg.norm(df, axis=1)]))
+        ys.append(_markup_error(p, c))
+        val.append(bool(samples["is_val"][j]))
+    n_pos = len(rows)
+    lgeom = geom.subset(landmarks)
+    ib = [i for i, c in enumerate(crops) if c.points is not None]
+    val_persons = {crops[samples["img"][j]].person for j in pos if samples["is_val"][j]}
+    for i in rng.choice(ib, size=min(len(ib), 1500), replace=False):
+        th = perturb_start(crops[i].theta, su_mean, rng, track=False, calibrated=False)
+        ang = rng.uniform(0, 2 * np.pi)
+        dist = rng.uniform(0.45, 1.0) * th[5]
+        th[3] += np.cos(ang) * dist
+        th[4] += np.sin(ang) * dist
+        th[5] *= float(np.exp(rng.choice([-1, 1]) * rng.uniform(0.35, 0.7)))
+        th_end, phi, frame = run_cascade(greys[i], lgeom, spec, stages, th, return_frame=True)
+        p, df = _readout(head, geom, th_end, frame, spec, refiner)
+        rows.append(np.concatenate([phi, np.linalg.norm(df, axis=1)]))
+        ys.append(_markup_error(p, crops[i]))
+        val.append(crops[i].person in val_persons)
+    x = np.stack(rows).astype(np.float32)
+    err = np.array(ys)
+    y = np.log(np.clip(err, 0.005, 1.0))[:, None]
+    val = np.array(val)
+    from scipy.stats import spearmanr
+
+    from .sdm import RidgeSolver
+
+    solver = RidgeSolver(x[~val], y[~val])
+    conv_val = val & (err < 0.1)
+    conv_val[n_pos:] = False
+    best = None
+    for alpha in (0.3, 1.0, 3.0, 10.0, 30.0):
+        mu, w, b = solver.solve(alpha)
+        pred = (x[conv_val] - mu) @ w[:, 0] + b[0]
+        rho = float(spearmanr(pred, err[conv_val]).statistic)
+        if best is None or rho > best[0]:
+            best = (rho, alpha)
+    assert best is not None
+    mu, w, b = fit_ridge(x, y, best[1])
+    q = QualityModel(_ro(mu), _ro(w[:, 0]), float(b[0]), log_target=True, n_extra=n_pts)
+    pred = np.exp((x[:n_pos] - mu) @ w[:, 0] + b[0])
+    good = err[:n_pos] < 0.08
+    thr = float(np.percentile(pred[good], 99)) if good.any() else 0.15
+    report = {"alpha": best[1], "val_spearman_converged": best[0], "n_pos": n_pos,
+              "n_neg": len(rows) - n_pos, "train_error_median": float(np.median(err[:n_pos]))}
+    return q, thr, report
 
 
 def _train_quality(
@@ -379,6 +582,10 @@ def save_model(model: ActiveModel, path: Path) -> None:
         "q_mu": model.quality.mu,
         "q_w": model.quality.weights,
     }
+    if model.refiner is not None:
+        arrays["refine_mu"] = model.refiner.mu
+        arrays["refine_w"] = model.refiner.weights
+        arrays["refine_b"] = model.refiner.bias
     for name, head in model.heads.items():
         arrays[f"head_{name}_anchors"] = head.anchors
         arrays[f"head_{name}_offsets"] = head.offsets
@@ -392,6 +599,9 @@ def save_model(model: ActiveModel, path: Path) -> None:
         "n_stages": len(model.stages),
         "alphas": [st.alpha for st in model.stages],
         "q_bias": model.quality.bias,
+        "q_log": model.quality.log_target,
+        "q_extra": model.quality.n_extra,
+        "refine_alpha": None if model.refiner is None else model.refiner.alpha,
         "error_threshold": model.error_threshold,
         "info": model.info,
         "paper": model.paper is not None,
@@ -409,11 +619,18 @@ def save_model(model: ActiveModel, path: Path) -> None:
     tmp.replace(path)
 
 
-def load_model(path: Path, *, with_skin: bool = True) -> ActiveModel:
+#: Older formats :func:`load_model` can still read with ``accept_older`` (benchmarks that
+#: compare a new model with the previous one in one run).
+_READABLE_FORMATS = (2,)
+
+
+def load_model(path: Path, *, with_skin: bool = True, accept_older: bool = False
+               ) -> ActiveModel:
     """Load a model written by :func:`save_model`.
 
     With ``with_skin`` the skin-colour model of the face finder is attached too (built into
-    the model directory on first use).
+    the model directory on first use). ``accept_older`` reads the previous format too
+    (format 2: no landmark refinement, a linear fit-quality estimate).
 
     Raises
     ------
@@ -429,7 +646,8 @@ def load_model(path: Path, *, with_skin: bool = True) -> ActiveModel:
         if "header" not in z:
             raise ValueError(f"{path} is not a facetrack model")
         header = json.loads(bytes(z["header"]).decode())
-        if header.get("format") != MODEL_FORMAT:
+        if header.get("format") != MODEL_FORMAT and not (
+                accept_older and header.get("format") in _READABLE_FORMATS):
             raise ModelFormatError(
                 f"{path}: model format {header.get('format')}, need {MODEL_FORMAT}"
                 " (rebuild with `facetrack model build`)")
@@ -449,13 +667,20 @@ def load_model(path: Path, *, with_skin: bool = True) -> ActiveModel:
 
     heads = {n: MarkupHead(n, a[f"head_{n}_anchors"], a[f"head_{n}_offsets"])
              for n in header.get("heads", [])}
+    refiner = None
+    if "refine_w" in a:
+        from .refine import LandmarkRefiner
+
+        refiner = LandmarkRefiner(a["refine_mu"], a["refine_w"], a["refine_b"],
+                                  header["refine_alpha"])
     warm_up()  # compile (or load the cached) feature kernels now, not on the first frame
     return ActiveModel(
         geom=geom,
         spec=FrameSpec(**header["spec"]),
         landmarks=a["landmarks"],
         stages=stages,
-        quality=QualityModel(a["q_mu"], a["q_w"], header["q_bias"]),
+        quality=QualityModel(a["q_mu"], a["q_w"], header["q_bias"],
+                             bool(header.get("q_log", False)), int(header.get("q_extra", 0))),
         su_mean=a["su_mean"],
         su_sd=a["su_sd"],
         au_lo=a["au_lo"],
@@ -465,6 +690,7 @@ def load_model(path: Path, *, with_skin: bool = True) -> ActiveModel:
         info=header["info"],
         paper=paper,
         heads=heads,
+        refiner=refiner,
         skin=_skin_model() if with_skin else None,
     )
 

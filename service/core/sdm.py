@@ -231,6 +231,7 @@ def train_cascade(
     *,
     eval_vertices: NDArray[np.int64],
     progress: Callable[[str], None] | None = None,
+    samples_out: dict | None = None,
 ) -> tuple[list[SdmStage], list[dict[str, float]], tuple[NDArray[np.float32], NDArray]]:
     """Train the cascade; ridge strength per stage chosen on held-out persons.
 
@@ -242,6 +243,10 @@ def train_cascade(
         model's inter-ocular distance).
     final : (features (n, D) float32, errors (n,) float64)
         Each sample's last-stage input features and its true point error after the cascade.
+
+    ``samples_out``, when given, receives each sample's image index (``"img"``), final
+    parameters (``"theta"``), face frame (``"frames"``: float16 maps, affine) and whether it
+    belongs to a validation person (``"is_val"``).
     """
     n_img = len(greys)
     samples: list[_Sample] = []
@@ -306,6 +311,11 @@ def train_cascade(
         [_point_error(geom, final[j : j + 1], gt[j : j + 1], eval_vertices) for j in
          range(len(samples))]
     )
+    if samples_out is not None:  # what the read-out refinement and quality training need
+        samples_out["img"] = np.array([s.img for s in samples])
+        samples_out["theta"] = final
+        samples_out["frames"] = [s.frame for s in samples]
+        samples_out["is_val"] = is_val
     return stages, report, (x_final, errors)
 
 
@@ -330,7 +340,8 @@ def run_cascade(
     *,
     reframe: bool = False,
     fixed_su: bool = False,
-) -> tuple[NDArray[np.float64], NDArray[np.float32]]:
+    return_frame: bool = False,
+):
     """Apply the cascade from ``theta0``.
 
     Returns
@@ -339,6 +350,9 @@ def run_cascade(
         The final estimate.
     phi : ndarray of shape (D,), float32
         The last stage's input features, for the fit-quality estimate.
+    frame : (maps, affine)
+        Only with ``return_frame``: the face frame the last stage read (for the landmark
+        refinement).
     """
     th = theta0.copy()
     frame = None
@@ -349,6 +363,8 @@ def run_cascade(
         if fixed_su:
             n[SU] = 0.0
         th = apply_norm_delta(th, n)
+    if return_frame:
+        return th, phi, frame
     return th, phi
 
 

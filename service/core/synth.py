@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 
 __all__ = [
     "SynthFrame", "similarity_theta", "synthetic_sequence", "background_only", "insert_gaps",
+    "render_expression", "expression_sequence", "EXPRESSION_SCHEDULE",
 ]
 
 
@@ -154,3 +155,94 @@ def insert_gaps(
         k = g
     seq += [(f, "face") for f in frames[k:]]
     return seq
+
+
+def render_expression(
+    image: NDArray[np.uint8], faces: NDArray[np.int64], src: NDArray[np.float64],
+    dst: NDArray[np.float64],
+) -> NDArray[np.uint8]:
+    """The image with the mesh's texture moved from vertices ``src`` to ``dst`` (pixels).
+
+    A piecewise-affine warp, triangle by triangle (CANDIDE-3's 184): each triangle of the
+    output inside the mesh samples the image through the affine map of its own vertices;
+    outside the mesh the image is unchanged. With ``dst`` the projection of the same pose
+    and other action units, the face changes expression and the head does not move.
+    """
+    out = image.copy()
+    h, w = image.shape[:2]
+    for tri in faces:
+        d = dst[tri].astype(np.float32)
+        sv = src[tri].astype(np.float32)
+        area = (d[1, 0] - d[0, 0]) * (d[2, 1] - d[0, 1]) - (d[2, 0] - d[0, 0]) * (d[1, 1] - d[0, 1])
+        if abs(area) < 1e-3:
+            continue
+        x0, y0 = np.floor(d.min(0)).astype(int)
+        x1, y1 = np.ceil(d.max(0)).astype(int) + 1
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+        if x1 <= x0 or y1 <= y0:
+            continue
+        a = cv2.getAffineTransform(d - np.float32([x0, y0]), sv)  # output rect -> image
+        patch = cv2.warpAffine(image, a, (x1 - x0, y1 - y0),
+                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_REFLECT)
+        mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.fillConvexPoly(mask, np.round((d - np.float32([x0, y0])) * 16).astype(np.int32),
+                           1, lineType=cv2.LINE_8, shift=4)
+        roi = out[y0:y1, x0:x1]
+        roi[mask > 0] = patch[mask > 0]
+    return out
+
+
+#: Action-unit changes of :func:`expression_sequence`: (name, first frame, length, AU deltas in
+#: ``ActionUnit`` order). Each is a raised-cosine bump from and back to the resting face.
+EXPRESSION_SCHEDULE: tuple[tuple[str, int, int, tuple[float, ...]], ...] = (
+    ("smile", 20, 40, (0.4, 0.0, 0.6, 0.0, -0.6, 0.0, 0.0)),
+    ("upper_lip_raiser", 70, 30, (0.8, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)),
+    ("jaw_drop", 110, 30, (0.0, 0.6, 0.0, 0.0, 0.0, 0.0, 0.0)),
+    ("brows", 150, 30, (0.0, 0.0, 0.0, 0.6, 0.0, -0.4, 0.0)),
+)
+
+
+def expression_sequence(
+    image: NDArray[np.uint8],
+    theta: NDArray[np.float64],
+    geom,
+    rng: np.random.Generator,
+    *,
+    n_frames: int = 190,
+    size: tuple[int, int] = (640, 480),
+    iod_px: float = 60.0,
+    noise_sd: float = 2.0,
+    fps: float = 25.0,
+    schedule=EXPRESSION_SCHEDULE,
+) -> Iterator[SynthFrame]:
+    """A still with a known CANDIDE-3 fit, its head fixed, its expression changing.
+
+    The still is placed once in a ``size`` canvas (similarity, face of ``iod_px``), then each
+    frame renders the mesh with the fit's action units plus the schedule's change
+    (:func:`render_expression`), with sensor noise. ``SynthFrame.theta`` holds the true
+    parameters of each frame: the pose never changes, the action units do; ``points`` are the
+    projected CANDIDE-3 vertices.
+    """
+    from .face import AU
+
+    w, h = size
+    k = iod_px / (0.94 * theta[5])
+    a_full = np.array([[k, 0.0, w / 2 - k * theta[3]], [0.0, k, h / 2 - k * theta[4]]])
+    canvas = cv2.warpAffine(cv2.resize(image, None, fx=k, fy=k, interpolation=cv2.INTER_AREA)
+                            if k < 1 else image,
+                            np.array([[1.0, 0, a_full[0, 2]], [0, 1.0, a_full[1, 2]]])
+                            if k < 1 else a_full, (w, h), flags=cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_REPLICATE)
+    th0 = similarity_theta(theta, a_full)
+    src = geom.project(th0)
+    for i in range(n_frames):
+        th = th0.copy()
+        for _, start, length, delta in schedule:
+            if start <= i < start + length:
+                bump = 0.5 - 0.5 * np.cos(2 * np.pi * (i - start) / length)
+                th[AU] = th[AU] + bump * np.asarray(delta)
+        dst = geom.project(th)
+        frame = render_expression(canvas, geom.faces, src, dst)
+        f = frame.astype(np.float32) + rng.normal(0, noise_sd, frame.shape).astype(np.float32)
+        yield SynthFrame(np.clip(f, 0, 255).astype(np.uint8), dst, th, round(i * 1000 / fps))

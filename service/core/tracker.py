@@ -59,6 +59,10 @@ class TrackerOptions:
         When the finder has nothing, every this many searches the cascade also looks at
         the full-resolution frame, upright and rotated by ±25° (small or tilted faces);
         0 disables it.
+    refine_landmarks : bool
+        Report the model's locally refined iBUG-68 points (``refine.py``) when it has a
+        refinement; False reports the markup head's read-out of the mesh (the fit-quality
+        estimate is the same either way).
     """
 
     mode: str = "default"
@@ -73,6 +77,7 @@ class TrackerOptions:
     start_scales: tuple[float, ...] = (0.85, 1.0, 1.18)
     min_box_agreement: float = 0.3
     rotated_search_every: int = 3
+    refine_landmarks: bool = True
 
     def __post_init__(self) -> None:
         if self.mode not in ("default", "paper"):
@@ -123,6 +128,7 @@ class Candidate:
     theta: NDArray[np.float64]
     error: float
     source: str
+    landmarks: NDArray[np.float64] | None = None  # the refined iBUG-68 read-out, when any
 
 
 def _check_image(image: object) -> NDArray[np.uint8]:
@@ -289,7 +295,7 @@ class Tracker:
         if cand is None or cand.error > self.error_threshold:
             return TrackResult(TrackStatus.LOST, 0, ms=ms)
         return self._result(TrackStatus.TRACKING, 0, cand.theta, cand.error,
-                            self.options.refine_passes + 1, ms)
+                            self.options.refine_passes + 1, ms, cand.landmarks)
 
     def track(self, image: NDArray[np.uint8], timestamp_ms: int) -> TrackResult:
         """Track one video frame.
@@ -320,7 +326,7 @@ class Tracker:
             cand = self._best_detection(image, ts)
             n_iters = self.options.refine_passes + 1
             if cand is not None and cand.error <= thr:
-                self._accept(cand.theta, cand.error)
+                self._accept(cand.theta, cand.error, cand.landmarks)
                 status = TrackStatus.TRACKING
             else:
                 status = TrackStatus.LOST if self._status in (
@@ -328,12 +334,12 @@ class Tracker:
                 self._status = status
                 return TrackResult(status, ts, ms=(time.perf_counter() - t0) * 1e3)
         else:
-            th, err, n_iters = self._fit(image, self._start(self._theta))
+            th, err, n_iters, lms = self._fit(image, self._start(self._theta))
             ok = err <= thr and self._plausible(th, image.shape)
             if ok:
                 self._bad = 0
                 self._recovering = 0
-                self._accept(th, err)
+                self._accept(th, err, lms)
                 status = TrackStatus.TRACKING
             else:
                 self._bad += 1
@@ -341,12 +347,12 @@ class Tracker:
                     else TrackStatus.RECOVERING
                 if status is TrackStatus.RECOVERING:
                     best = self._best_detection(image, ts,
-                                                current=Candidate(th, err, "track"))
+                                                current=Candidate(th, err, "track", lms))
                     if best is not None and best.error <= thr:
                         self._bad = 0
                         self._recovering = 0
-                        self._accept(best.theta, best.error)
-                        th, err = best.theta, best.error
+                        self._accept(best.theta, best.error, best.landmarks)
+                        th, err, lms = best.theta, best.error, best.landmarks
                         status = TrackStatus.TRACKING
                     else:
                         self._recovering += 1
@@ -358,17 +364,20 @@ class Tracker:
                 if status is not TrackStatus.TRACKING and self._plausible(th, image.shape):
                     self._theta = th  # keep following while it is still plausible
                     self._last_err = err
+                    self._lms = lms
                 elif status is TrackStatus.TRACKING and self._bad:
                     self._theta = th
                     self._last_err = err
+                    self._lms = lms
         self._status = status
         assert self._theta is not None
         return self._result(status, ts, self._theta, self._last_err, n_iters,
-                            (time.perf_counter() - t0) * 1e3)
+                            (time.perf_counter() - t0) * 1e3, self._lms)
 
     # -- internals ---------------------------------------------------------------------------
 
     _last_err: float = field(default=float("nan"), init=False, repr=False)
+    _lms: NDArray[np.float64] | None = field(default=None, init=False, repr=False)
 
     def _start(self, prev: NDArray[np.float64]) -> NDArray[np.float64]:
         th = prev.copy()
@@ -376,8 +385,9 @@ class Tracker:
         th[AU] = 0.0
         return th
 
-    def _fit(self, image: NDArray[np.uint8],
-             theta0: NDArray[np.float64]) -> tuple[NDArray[np.float64], float, int]:
+    def _fit(self, image: NDArray[np.uint8], theta0: NDArray[np.float64]
+             ) -> tuple[NDArray[np.float64], float, int, NDArray[np.float64] | None]:
+        """Parameters, predicted error, iterations and (refined) iBUG-68 read-out or None."""
         m = self.model
         if self.options.mode == "paper":
             from .aam import search
@@ -386,23 +396,29 @@ class Tracker:
             th0 = theta0.copy()
             th0[SU] = aam.su
             res = search(aam, image, m.geom, th0, au_lo=m.au_lo, au_hi=m.au_hi)
-            return res.theta, res.error, res.n_iters
+            return res.theta, res.error, res.n_iters, None
         fixed = self._su is not None
-        th, phi = run_cascade(image, m.lgeom, m.spec, m.stages, theta0, fixed_su=fixed)
+        th, phi, frame = run_cascade(image, m.lgeom, m.spec, m.stages, theta0, fixed_su=fixed,
+                                     return_frame=True)
         th[AU] = np.clip(th[AU], m.au_lo, m.au_hi)
         lim = 3.0 * m.su_sd
         th[SU] = np.clip(th[SU], m.su_mean - lim, m.su_mean + lim)
-        return th, m.quality.predict(phi), len(m.stages)
+        head = m.heads.get("ibug68")
+        if m.refiner is None or head is None:
+            return th, m.quality.predict(phi), len(m.stages), None
+        lms, df = m.refiner.refine(frame[0], m.spec, frame[1], head.points(m.geom, th))
+        err = m.quality.predict(phi, np.sqrt((df * df).sum(axis=1)))
+        return th, err, len(m.stages), lms if self.options.refine_landmarks else None
 
     def _fit_from(self, image, theta0) -> Candidate:
-        th, err, _ = self._fit(image, theta0)
+        th, err, _, lms = self._fit(image, theta0)
         for _ in range(self.options.refine_passes):
-            th2, err2, _ = self._fit(image, self._start(th))
+            th2, err2, _, lms2 = self._fit(image, self._start(th))
             if err2 <= err or not np.isfinite(err):
-                th, err = th2, err2
+                th, err, lms = th2, err2, lms2
         if not self._plausible(th, image.shape):
             err = float("inf")
-        return Candidate(th, err, "detect")
+        return Candidate(th, err, "detect", lms)
 
     def _best_detection(self, image, ts: int, current: Candidate | None = None
                         ) -> Candidate | None:
@@ -434,7 +450,7 @@ class Tracker:
                 c = self._fit_from(image, th0)
                 if box_iou(_mesh_box(self.model, c.theta), b) < self.options.min_box_agreement:
                     continue
-                cands.append(Candidate(c.theta, c.error, b.source))
+                cands.append(Candidate(c.theta, c.error, b.source, c.landmarks))
         if not cands:
             return None
         best = min(cands, key=lambda c: c.error)
@@ -451,9 +467,11 @@ class Tracker:
             return False
         return -0.5 * s < th[3] < w + 0.5 * s and -0.5 * s < th[4] < h + 0.5 * s
 
-    def _accept(self, th: NDArray[np.float64], err: float) -> None:
+    def _accept(self, th: NDArray[np.float64], err: float,
+                lms: NDArray[np.float64] | None = None) -> None:
         self._theta = th
         self._last_err = err
+        self._lms = lms
         n_cal = self.options.calibration_frames
         if self._su is None and n_cal > 0:
             # well-fitted frames calibrate the person: the median over them is robust to
@@ -470,12 +488,14 @@ class Tracker:
                     tuple(float(v) for v in self._au0))
 
     def _result(self, status: TrackStatus, ts: int, th: NDArray[np.float64], err: float,
-                n_iters: int, ms: float) -> TrackResult:
+                n_iters: int, ms: float, lms: NDArray[np.float64] | None = None
+                ) -> TrackResult:
         g = self.model.geom
         verts = g.vertices(th[SU], th[AU])
         pts = project_points(verts, th[:N_POSE])
-        head = self.model.heads.get("ibug68")
-        lms = head.points(g, th) if head is not None else np.zeros((0, 2))
+        if lms is None:
+            head = self.model.heads.get("ibug68")
+            lms = head.points(g, th) if head is not None else np.zeros((0, 2))
         return TrackResult(status=status, timestamp_ms=ts, pose=Pose.from_array(th[:N_POSE]),
                            action_units=th[AU] - self._au0, shape_units=th[SU].copy(),
                            points=pts,

@@ -560,7 +560,8 @@ class _Connection:
             next_start = time.perf_counter() + period
             assert self.session is not None and self.spec is not None
             try:
-                out = await self.session.track(self.spec, frame, hello.outputs.points)
+                out = await self.session.track(self.spec, frame,
+                                               hello.outputs.points or hello.outputs.landmarks)
             except FrameError as exc:
                 await self._error(exc.code, str(exc), frame.seq)
                 continue
@@ -585,7 +586,8 @@ class _Connection:
     def _reply(self, hello: Hello, frame: Frame, sf: SessionFrame, latency_ms: float) -> str:
         r = sf.result
         o = hello.outputs
-        d = r.to_json(with_points=o.points) if (o.json_params or o.points) else {}
+        mesh = o.points or o.landmarks
+        d = r.to_json(with_points=mesh) if (o.json_params or mesh) else {}
         reply = FrameReply(
             seq=frame.seq,
             timestamp_ms=frame.timestamp_ms,
@@ -597,6 +599,7 @@ class _Connection:
             n_iters=r.n_iters if o.json_params else None,
             converged=r.converged if o.json_params else None,
             points=d.get("points") if o.points else None,  # type: ignore[arg-type]
+            landmarks=d.get("landmarks68") if o.landmarks else None,  # type: ignore[arg-type]
             track_ms=round(sf.track_ms, 3),
             latency_ms=round(latency_ms, 3),
             n_dropped=self.n_dropped,
@@ -642,6 +645,7 @@ class UploadOptions(BaseModel):
     fba: FbaOptions = Field(default_factory=FbaOptions)
     calibration: dict[str, Any] | None = None
     points: bool = Field(default=False, description="Include the projected mesh points.")
+    landmarks: bool = Field(default=False, description="Include the 68 iBUG points (landmarks).")
     max_frames: int | None = Field(default=None, ge=1, description="Track at most this many.")
 
 
@@ -740,7 +744,7 @@ async def _upload_stream(
         i = 0
         while i < limit:
             try:
-                step = await job.step(i, fps, options.points)
+                step = await job.step(i, fps, options.points or options.landmarks)
             except (ValueError, FrameError) as exc:
                 yield _line({"type": "error", "code": "bad_frame", "seq": i, "message": str(exc)})
                 i += 1
@@ -749,7 +753,12 @@ async def _upload_stream(
                 break
             metrics.frames.labels(mode="upload").inc()
             chunks.append(step.chunk)
-            d = step.result.to_json(with_points=options.points)
+            d = step.result.to_json(with_points=options.points or options.landmarks)
+            if options.landmarks:
+                d["landmarks"] = d.get("landmarks68")
+            if not options.points:
+                d.pop("points", None)
+                d.pop("landmarks68", None)
             d.update(
                 type="frame",
                 seq=i,

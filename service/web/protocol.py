@@ -153,6 +153,10 @@ class Outputs(_Model):
     fba: bool = Field(default=True, description="MPEG-4 FBA bitstream chunks (binary messages).")
     fap: bool = Field(default=False, description="FAP values in each FrameReply (for .fap files).")
     points: bool = Field(default=False, description="The 113 projected mesh points, pixels.")
+    landmarks: bool = Field(
+        default=False,
+        description="The face read out as the 68 iBUG/300-W points (0-based pixels, iBUG order).",
+    )
 
     model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 
@@ -249,6 +253,9 @@ class FrameReply(_Model):
     n_iters: int | None = None
     converged: bool | None = None
     points: list[list[float]] | None = None
+    landmarks: list[list[float]] | None = Field(
+        default=None, description="68 iBUG points [x, y] (pixels), with outputs.landmarks."
+    )
     track_ms: float = Field(description="Decode + track + encode time, milliseconds.")
     latency_ms: float = Field(description="Frame received → reply queued, milliseconds.")
     n_dropped: int = Field(description="Frames dropped in this session so far (live mode).")

@@ -394,3 +394,31 @@ def test_server_shutdown_mid_stream_leaves_a_valid_fba(tmp_path):
         stop_server(server)
     frames = decode(fba.read_bytes())
     assert 5 < len(frames) < N
+
+
+def test_landmarks_output_gives_the_68_ibug_points_of_facetrack_track(server, tmp_path):
+    """outputs.landmarks: each FrameReply carries the 68 iBUG points, the same as the
+    ``landmarks68`` of `facetrack track` on the same frames; without it, none are sent."""
+    n = 20
+    summary = _stream(server, mode="lossless", paced=False, encoding="bgr", max_frames=n,
+                      outputs={"landmarks": True, "points": False})
+    track = tmp_path / "track.jsonl"
+    _facetrack("track", str(clip_path()), "--out", str(track), "--max-frames", str(n))
+    ref = [json.loads(x) for x in track.read_text().splitlines()]
+    got = summary.replies
+    assert [r["seq"] for r in got] == list(range(n))
+    n_tracked = 0
+    for g, want in zip(got, ref, strict=True):
+        assert "points" not in g or g["points"] is None
+        if want["status"] != "tracking":
+            continue
+        n_tracked += 1
+        lm = np.asarray(g["landmarks"])
+        assert lm.shape == (68, 2)
+        np.testing.assert_allclose(lm, np.asarray(want["landmarks68"]), atol=0.011)
+        # iBUG order: the subject's right eye (36-41) is left of the left eye in the image
+        assert lm[36:42, 0].mean() < lm[42:48, 0].mean()
+        assert lm[8, 1] > lm[30, 1] > lm[27, 1]  # chin below the nose tip below the bridge
+    assert n_tracked >= n // 2
+    plain = _stream(server, mode="lossless", paced=False, encoding="bgr", max_frames=3)
+    assert all(r.get("landmarks") is None for r in plain.replies)

@@ -108,3 +108,20 @@ def test_upload_limits_and_keys(app_factory):
         assert r.status_code == 422
         r = c.post("/v1/track/file", files={"files": ("a.bin", b"not a video", "x/y")})
         assert _lines(r)[-1]["code"] == "bad_upload"
+
+
+def test_upload_landmarks_option_adds_the_68_ibug_points(app_factory, clip_frames):
+    files = [("files", (f"{i}.jpg", cv2.imencode(".jpg", im)[1].tobytes(), "image/jpeg"))
+             for i, im in enumerate(clip_frames[:3])]  # fmt: skip
+    with TestClient(app_factory()) as c:
+        r = c.post("/v1/track/file", files=files,
+                   data={"options": json.dumps({"fps": 10, "landmarks": True})})  # fmt: skip
+        plain = c.post("/v1/track/file", files=files, data={"options": json.dumps({"fps": 10})})
+    frames = [x for x in _lines(r) if x["type"] == "frame"]
+    assert len(frames) == 3
+    tracked = [x for x in frames if x["status"] == "tracking"]
+    assert tracked
+    for x in tracked:
+        assert len(x["landmarks"]) == 68 and all(len(p) == 2 for p in x["landmarks"])
+        assert "points" not in x and "landmarks68" not in x
+    assert all("landmarks" not in x for x in _lines(plain) if x["type"] == "frame")

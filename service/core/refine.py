@@ -1,0 +1,103 @@
+"""Local landmark refinement: each read-out markup point moved by its own small regression.
+
+The markup head (``markup.py``) reads the iBUG-68 points off the fitted CANDIDE-3 mesh: an
+anchor vertex plus a constant offset. Where the mesh cannot follow the annotators' points
+(the jaw silhouette, the brows' shape, the lips), a per-point linear map from the gradient-
+orientation descriptor *at that point* (the same face frame and orientation maps the cascade
+used) to a 2D correction in frame pixels corrects it: ``delta_k = d_k @ W_k + b_k``. The
+frame is roll- and scale-normalised, so one map serves every pose; the correction is turned
+back into image pixels with the frame's inverse linear part.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .features import FrameSpec, sample_descriptors
+
+__all__ = ["LandmarkRefiner", "train_refiner"]
+
+
+@dataclass(frozen=True)
+class LandmarkRefiner:
+    """Per-point ridge maps ``(P, D, 2)`` from a point's descriptor to its frame correction."""
+
+    mu: NDArray[np.float32]  # (P, D)
+    weights: NDArray[np.float32]  # (P, D, 2)
+    bias: NDArray[np.float32]  # (P, 2)
+    alpha: float
+
+    @cached_property
+    def offset(self) -> NDArray[np.float32]:
+        """``bias - mu @ W`` per point: the map as ``d @ W + offset``."""
+        return (self.bias - np.einsum("pd,pdc->pc", self.mu, self.weights)).astype(np.float32)
+
+    def frame_delta(self, desc: NDArray[np.float32]) -> NDArray[np.float32]:
+        """Corrections ``(P, 2)`` (frame pixels) for descriptors ``(P, D)``."""
+        return np.einsum("pd,pdc->pc", desc, self.weights) + self.offset
+
+    def refine(self, maps: NDArray, spec: FrameSpec, affine: NDArray[np.float64],
+               points: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float32]]:
+        """The image points ``(P, 2)`` refined on ``maps``; also the frame corrections."""
+        lin = affine[:, :2]
+        pf = points @ lin.T + affine[:, 2]
+        df = self.frame_delta(sample_descriptors(maps, spec, pf))
+        return points + df.astype(np.float64) @ np.linalg.inv(lin).T, df
+
+
+def train_refiner(
+    desc: NDArray[np.float32],
+    target: NDArray[np.float64],
+    is_val: NDArray[np.bool_],
+    alphas: Sequence[float] = (0.1, 0.3, 1.0, 3.0, 10.0),
+) -> tuple[LandmarkRefiner, dict]:
+    """Per-point ridge regressions; one strength for all points, chosen on held-out people.
+
+    Parameters
+    ----------
+    desc : ndarray of shape (n, P, D), float32
+        Descriptors at the read-out points of n training samples.
+    target : ndarray of shape (n, P, 2)
+        True point minus read-out point, frame pixels.
+    is_val : ndarray of shape (n,), bool
+        Samples of the validation people (strength selection).
+    """
+    n, n_pts, d = desc.shape
+    tr = ~is_val
+
+    def fit(rows: NDArray[np.bool_], alpha: float):
+        mu = np.empty((n_pts, d), np.float32)
+        w = np.empty((n_pts, d, 2), np.float32)
+        b = np.empty((n_pts, 2), np.float32)
+        for k in range(n_pts):
+            x = desc[rows, k, :].astype(np.float64)
+            y = target[rows, k, :]
+            m = x.mean(0)
+            xc = x - m
+            g = xc.T @ xc
+            lam = alpha * np.trace(g) / d
+            w[k] = np.linalg.solve(g + lam * np.eye(d), xc.T @ (y - y.mean(0)))
+            mu[k], b[k] = m, y.mean(0)
+        return LandmarkRefiner(mu, w, b, alpha)
+
+    base = float(np.linalg.norm(target[is_val], axis=2).mean())
+    best = None
+    scores = {}
+    for a in alphas:
+        r = fit(tr, a)
+        pred = np.einsum("npd,pdc->npc", desc[is_val], r.weights) + r.offset
+        e = float(np.linalg.norm(target[is_val] - pred, axis=2).mean())
+        scores[a] = e
+        if best is None or e < best[0]:
+            best = (e, a)
+    assert best is not None
+    final = fit(np.ones(n, bool), best[1])
+    for arr in (final.mu, final.weights, final.bias):
+        arr.setflags(write=False)
+    return final, {"alpha": best[1], "val_px_before": base, "val_px_after": best[0],
+                   "val_px_by_alpha": {str(k): v for k, v in scores.items()}}

@@ -1,0 +1,137 @@
+"""Training data and the pieces the model build adds (issue 10): held-out sets, mirrored
+markups, degradations, expression re-renders, the landmark refinement, the fit-quality model."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from service.core.adaptations import (
+    IBUG68_MIRROR,
+    Adaptation,
+    degrade,
+    make_crops,
+    mirror_permutation,
+)
+from service.core.annotations import iter_dataset, iter_heldout, markup_targets
+from service.core.face import AU
+from service.core.fitting import fit_landmarks
+from service.core.refine import train_refiner
+from service.core.synth import expression_sequence, render_expression
+
+
+@pytest.fixture(scope="module")
+def lfpw_adaptation(data_dir, geom):
+    ann = next(a for a in iter_dataset(data_dir) if a.source == "lfpw_train")
+    t, v, w = markup_targets(ann)
+    fit = fit_landmarks(geom, t, v, w, ann.iod)
+    return Adaptation(ann, fit.theta, fit.residual)
+
+
+def test_held_out_sets_share_no_person_or_photo_with_training(data_dir):
+    train = list(iter_dataset(data_dir))
+    held = list(iter_heldout(data_dir))
+    assert {a.source for a in held} == {"300w_indoor", "300w_outdoor", "lfpw_test"}
+    assert len(held) >= 600
+    assert not {a.person for a in train} & {a.person for a in held}
+    assert not {a.image_path for a in train} & {a.image_path for a in held}
+    # LFPW's near-duplicates of test photos are not trained on
+    names = {a.image_path.stem for a in train if a.source == "lfpw_train"}
+    assert not names & {"image_0862", "image_0215", "image_0828"}
+    assert len(names) > 790
+
+
+def test_mirrored_crop_markup_follows_the_mirrored_fit(lfpw_adaptation, geom):
+    ad = lfpw_adaptation
+    crops = make_crops([ad], rng=np.random.default_rng(0), mirror_perm=mirror_permutation(geom))
+    assert len(crops) == 2 and crops[1].mirrored
+    assert sorted(IBUG68_MIRROR.tolist()) == list(range(68))
+    for c in crops:
+        assert c.points is not None and c.points.shape == (68, 2)
+        p = geom.project(c.theta)
+        # eye corners and mouth corners of the markup sit on their CANDIDE vertices
+        for i, v in ((36, 53), (45, 20), (48, 64), (54, 31), (39, 56), (42, 23)):
+            assert np.linalg.norm(p[v] - c.points[i]) < 0.12 * c.iod, (c.mirrored, i)
+        # iBUG order survives the flip: the subject's right eye is on the image's left
+        assert c.points[36, 0] < c.points[45, 0]
+
+
+def test_degrade_keeps_the_image_and_changes_it(lfpw_adaptation):
+    img = cv2.imread(str(lfpw_adaptation.ann.image_path))
+    rng = np.random.default_rng(3)
+    for _ in range(8):
+        out = degrade(img, rng)
+        assert out.shape == img.shape and out.dtype == np.uint8
+        assert np.abs(out.astype(int) - img).mean() > 0.3
+
+
+def test_render_expression_moves_only_the_mesh(lfpw_adaptation, geom):
+    ad = lfpw_adaptation
+    img = cv2.imread(str(ad.ann.image_path))
+    src = geom.project(ad.theta)
+    same = render_expression(img, geom.faces, src, src)
+    assert np.abs(same.astype(int) - img).max() <= 1
+    th = ad.theta.copy()
+    th[AU.start + 1] += 0.6  # jaw drop
+    out = render_expression(img, geom.faces, src, geom.project(th))
+    diff = np.abs(out.astype(int) - img).sum(axis=2) > 0
+    ys, xs = np.nonzero(diff)
+    assert len(ys) > 50
+    hull = cv2.convexHull(np.concatenate([src, geom.project(th)]).astype(np.float32))
+    inside = [cv2.pointPolygonTest(hull, (float(x), float(y)), True) > -2
+              for x, y in zip(xs[::7], ys[::7], strict=True)]
+    assert all(inside)
+
+
+def test_expression_sequence_keeps_the_pose(lfpw_adaptation, geom):
+    img = cv2.imread(str(lfpw_adaptation.ann.image_path))
+    frames = list(expression_sequence(img, lfpw_adaptation.theta, geom,
+                                      np.random.default_rng(0), n_frames=60))
+    poses = np.stack([f.theta[:6] for f in frames])
+    assert np.ptp(poses, axis=0).max() == 0.0
+    aus = np.stack([f.theta[AU] for f in frames])
+    assert np.ptp(aus, axis=0).max() > 0.3
+    assert frames[0].image.shape == (480, 640, 3)
+
+
+def test_refiner_learns_a_per_point_linear_map():
+    rng = np.random.default_rng(0)
+    n, p, d = 600, 5, 16
+    desc = rng.normal(size=(n, p, d)).astype(np.float32)
+    w = rng.normal(size=(p, d, 2))
+    target = np.einsum("npd,pdc->npc", desc, w) + 0.05 * rng.normal(size=(n, p, 2)) + 1.0
+    ref, rep = train_refiner(desc, target, np.arange(n) % 5 == 0, alphas=(1e-3, 1e-2, 1.0))
+    assert rep["alpha"] < 1.0
+    pred = ref.frame_delta(desc[0])
+    np.testing.assert_allclose(pred, target[0], atol=0.2)
+    assert rep["val_px_after"] < 0.1 * rep["val_px_before"]
+
+
+def test_model_refines_landmarks_and_estimates_their_error(model, data_dir):
+    """The built model's refinement and fit-quality estimate on held-out faces: the refined
+    read-out is nearer the markup than the mesh's, and the estimate ranks the errors."""
+    from service.core.detect import box_iou, detect_cascade, landmark_box
+    from service.core.tracker import Tracker, TrackerOptions
+
+    if model.refiner is None:
+        pytest.skip("model built without the landmark refinement")
+    anns = [a for a in iter_heldout(data_dir) if a.source == "lfpw_test"][:40]
+    refined, plain, est = [], [], []
+    for a in anns:
+        img = cv2.imread(str(a.image_path))
+        tb = landmark_box(a.points)
+        box = max(detect_cascade(img), key=lambda b: box_iou(b, tb), default=None)
+        if box is None or box_iou(box, tb) < 0.3:
+            continue
+        for opt, out in ((TrackerOptions(), refined), (TrackerOptions(refine_landmarks=False),
+                                                        plain)):
+            c = Tracker(model, opt, finder=lambda im, ts, b=box: [b])._best_detection(img, 0)
+            lm = c.landmarks if c.landmarks is not None else model.heads["ibug68"].points(
+                model.geom, c.theta)
+            out.append(np.linalg.norm(lm - a.points, axis=1).mean() / a.iod)
+        est.append(c.error)
+    assert len(refined) >= 30
+    assert np.mean(refined) < 0.97 * np.mean(plain)
+    rank = np.corrcoef(np.argsort(np.argsort(est)), np.argsort(np.argsort(refined)))[0, 1]
+    assert rank > 0.3, rank
