@@ -175,7 +175,7 @@ class BuildOptions:
     person_filter: Callable[[str], bool] | None = None  # keep only these persons (CV folds)
     fits: tuple | None = None  # precomputed (accepted, rejected) from fit_dataset
     degrade_fraction: float = 0.5  # crops given video-phone degradations (adaptations.degrade)
-    expression_fraction: float = 0.0  # crops re-rendered with other action units, same pose
+    expression_fraction: float = 0.3  # crops re-rendered with other action units, same pose
     refine: bool = True  # train the local landmark refinement (refine.py)
     max_images: int | None = None  # a seeded subsample of the faces (quick experiments)
 
@@ -516,7 +516,9 @@ def _train_quality_markup(greys, crops, geom, spec, landmarks, stages, x_final, 
         if best is None or rho > best[0]:
             best = (rho, alpha)
     assert best is not None
-    mu, w, b = fit_ridge(x, y, best[1])
+    # kept as trained without the validation people (a refit on all would cost a second
+    # Gram matrix of 5,188 features: minutes, for a tenth more samples)
+    mu, w, b = solver.solve(best[1])
     q = QualityModel(_ro(mu), _ro(w[:, 0]), float(b[0]), log_target=True, n_extra=n_pts)
     pred = np.exp((x[:n_pos] - mu) @ w[:, 0] + b[0])
     good = err[:n_pos] < 0.08

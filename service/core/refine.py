@@ -39,7 +39,8 @@ class LandmarkRefiner:
 
     def frame_delta(self, desc: NDArray[np.float32]) -> NDArray[np.float32]:
         """Corrections ``(P, 2)`` (frame pixels) for descriptors ``(P, D)``."""
-        return np.einsum("pd,pdc->pc", desc, self.weights) + self.offset
+        # a batched (1, D) @ (D, 2) product per point: BLAS, unlike einsum
+        return np.matmul(desc[:, None, :], self.weights)[:, 0, :] + self.offset
 
     def refine(self, maps: NDArray, spec: FrameSpec, affine: NDArray[np.float64],
                points: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float32]]:
@@ -47,7 +48,10 @@ class LandmarkRefiner:
         lin = affine[:, :2]
         pf = points @ lin.T + affine[:, 2]
         df = self.frame_delta(sample_descriptors(maps, spec, pf))
-        return points + df.astype(np.float64) @ np.linalg.inv(lin).T, df
+        a, b, c, d = float(lin[0, 0]), float(lin[0, 1]), float(lin[1, 0]), float(lin[1, 1])
+        det = a * d - b * c
+        inv_t = np.array([[d, -c], [-b, a]]) / det  # (lin^-1)^T of the 2x2 linear part
+        return points + df.astype(np.float64) @ inv_t, df
 
 
 def train_refiner(
@@ -69,34 +73,38 @@ def train_refiner(
     """
     n, n_pts, d = desc.shape
     tr = ~is_val
+    x_all = np.ascontiguousarray(desc.transpose(1, 0, 2))  # (P, n, D)
 
-    def fit(rows: NDArray[np.bool_], alpha: float):
-        mu = np.empty((n_pts, d), np.float32)
-        w = np.empty((n_pts, d, 2), np.float32)
-        b = np.empty((n_pts, 2), np.float32)
-        for k in range(n_pts):
-            x = desc[rows, k, :].astype(np.float64)
-            y = target[rows, k, :]
-            m = x.mean(0)
-            xc = x - m
-            g = xc.T @ xc
-            lam = alpha * np.trace(g) / d
-            w[k] = np.linalg.solve(g + lam * np.eye(d), xc.T @ (y - y.mean(0)))
-            mu[k], b[k] = m, y.mean(0)
-        return LandmarkRefiner(mu, w, b, alpha)
+    def moments(rows: NDArray[np.bool_]):
+        x = x_all[:, rows, :]
+        y = target[rows].transpose(1, 0, 2)  # (P, m, 2)
+        m = x.mean(1, keepdims=True, dtype=np.float64)
+        ym = y.mean(1, keepdims=True)
+        xc = (x - m.astype(np.float32))
+        g = np.matmul(xc.transpose(0, 2, 1), xc).astype(np.float64)  # (P, D, D), batched BLAS
+        r = np.matmul(xc.transpose(0, 2, 1), (y - ym).astype(np.float32)).astype(np.float64)
+        return m[:, 0, :], ym[:, 0, :], g, r
+
+    def fit(mom, alpha: float) -> LandmarkRefiner:
+        m, ym, g, r = mom
+        lam = alpha * np.trace(g, axis1=1, axis2=2) / d  # (P,)
+        w = np.linalg.solve(g + lam[:, None, None] * np.eye(d), r)  # (P, D, 2)
+        return LandmarkRefiner(m.astype(np.float32), w.astype(np.float32),
+                               ym.astype(np.float32), alpha)
 
     base = float(np.linalg.norm(target[is_val], axis=2).mean())
     best = None
     scores = {}
+    mom_tr = moments(tr)
     for a in alphas:
-        r = fit(tr, a)
+        r = fit(mom_tr, a)
         pred = np.einsum("npd,pdc->npc", desc[is_val], r.weights) + r.offset
         e = float(np.linalg.norm(target[is_val] - pred, axis=2).mean())
         scores[a] = e
         if best is None or e < best[0]:
             best = (e, a)
     assert best is not None
-    final = fit(np.ones(n, bool), best[1])
+    final = fit(moments(np.ones(n, bool)), best[1])
     for arr in (final.mu, final.weights, final.bias):
         arr.setflags(write=False)
     return final, {"alpha": best[1], "val_px_before": base, "val_px_after": best[0],
