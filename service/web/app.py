@@ -29,20 +29,26 @@ import cv2
 from fastapi import FastAPI, HTTPException, Request, WebSocket
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from starlette.background import BackgroundTask
+from starlette.types import ASGIApp, Receive, Scope, Send
 from starlette.websockets import WebSocketDisconnect
 
-from service.session import SessionFrame, SessionOptions
+from service.session import SessionOptions
 
 from .compute import (
+    IMAGE_SUFFIXES,
     ComputeLost,
     Frame,
     ProcessHost,
+    ReplyOptions,
+    Served,
     SessionHandle,
     ThreadHost,
     UploadHandle,
 )
-from .frames import FrameError, FrameSpec, check_payload
+from .frames import FrameError, FrameSpec, check_payload, image_size, sniff_upload
 from .metrics import CONTENT_TYPE_LATEST, Metrics
+from .origins import OriginGuard
 from .protocol import (
     PROTOCOL_VERSION,
     CalibrationReply,
@@ -54,16 +60,16 @@ from .protocol import (
     FbaOptions,
     FrameEncoding,
     FrameFlag,
-    FrameReply,
     Hello,
     Mode,
     Ready,
-    ResumeState,
     UploadDone,
     UploadProgress,
     unpack_frame,
 )
+from .rooms import Publication, PublisherInfo, RoomHub, serve_watcher
 from .settings import WebSettings, compute_processes, settings_from_env
+from .webclient import add_web_client
 
 __all__ = ["create_app", "app_factory", "load_service_model"]
 
@@ -102,6 +108,16 @@ class _Gate:
         self.n_open -= 1
 
 
+def _process_host(settings: WebSettings, n_compute: int) -> ProcessHost:
+    return ProcessHost(
+        settings.model_path,
+        n_compute,
+        n_detect=settings.detect_processes,
+        detect_nice=settings.detect_nice,
+        heavy_pixels=settings.heavy_pixels,
+    )
+
+
 def create_app(settings: WebSettings | None = None, *, model: Any = None) -> FastAPI:
     """Build the service.
 
@@ -133,7 +149,7 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
             # process needs none, unless the file is missing and must be built first.
             if model is None and not _model_file(settings).exists():
                 await loop.run_in_executor(pool, load_service_model, settings)
-            host = ProcessHost(settings.model_path, n_compute)
+            host = _process_host(settings, n_compute)
             try:
                 await host.start()
             except ComputeLost:
@@ -143,19 +159,28 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
                 # an outdated default model: rebuilt here once, then loaded by the children
                 log.warning("compute processes could not load the model; rebuilding it")
                 await loop.run_in_executor(pool, load_service_model, settings)
-                host = ProcessHost(settings.model_path, n_compute)
+                host = _process_host(settings, n_compute)
                 await host.start()
         else:
             loaded = model
             if loaded is None:
                 loaded = await loop.run_in_executor(pool, load_service_model, settings)
             host = ThreadHost(loaded, pool)
+        relay = None
+        if settings.rooms_redis_url:
+            from .relay import RedisRelay
+
+            relay = RedisRelay(settings.rooms_redis_url, app.state.rooms, settings, metrics)
+            await relay.start()
+            app.state.rooms.relay = relay
         app.state.ready = True
         app.state.host = host
         try:
             yield
         finally:
             app.state.ready = False
+            if relay is not None:
+                await relay.stop()
             host.shutdown()
             pool.shutdown(wait=True, cancel_futures=True)
 
@@ -165,11 +190,18 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
         summary="CANDIDE-3 face tracking with MPEG-4 FBA output",
         description="WebSocket protocol: see docs/protocol.md (`/v1/track`).",
         lifespan=lifespan,
+        docs_url=None,  # served by add_web_client with local assets (no CDN)
+        redoc_url=None,
     )
+    add_web_client(app)
     app.state.settings = settings
     app.state.metrics = metrics
+    if settings.protect_docs_metrics and settings.api_keys:
+        app.add_middleware(DocsMetricsKey, api_keys=settings.api_keys)
     app.state.gate = _Gate(settings.max_sessions)
+    app.state.rooms = RoomHub(settings.max_watcher_queue)
     app.state.ready = False
+    app.add_middleware(OriginGuard, allowed=settings.allowed_origins)
 
     @app.get("/healthz", tags=["health"])
     async def healthz() -> dict[str, str]:
@@ -194,6 +226,11 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
         await ws.accept()
         await _Connection(ws, app).run()
 
+    @app.websocket("/v1/rooms/{room}")
+    async def room_ws(ws: WebSocket, room: str) -> None:
+        await ws.accept()
+        await serve_watcher(ws, room, app.state.rooms, settings, metrics)
+
     @app.post(
         "/v1/track/file",
         tags=["track"],
@@ -211,15 +248,31 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
         length = int(request.headers.get("content-length") or 0)
         if length > settings.max_upload_bytes:
             raise HTTPException(413, f"upload of {length} bytes; limit {settings.max_upload_bytes}")
+        # a body that stalls for body_timeout_s is answered 408 (slow-body connections)
+        request = Request(request.scope, _timed_receive(request.receive, settings.body_timeout_s))
         tmp = tempfile.TemporaryDirectory(prefix="facetrack-upload-")
+        job: UploadHandle | None = None
         try:
             paths, options = await _save_upload(request, Path(tmp.name), settings)
+            opened = await _open_upload(app, paths, options)
         except BaseException:
             tmp.cleanup()
             raise
+        if isinstance(opened, bytes):  # refused before any frame: one error line
+            tmp.cleanup()
+            return StreamingResponse(iter([opened]), media_type="application/x-ndjson")
+        job = opened[0]
         metrics.uploads.inc()
+
+        async def cleanup() -> None:  # also when the stream never starts (client gone)
+            with contextlib.suppress(Exception):
+                await asyncio.shield(job.close())
+            tmp.cleanup()
+
         return StreamingResponse(
-            _upload_stream(app, paths, options, tmp), media_type="application/x-ndjson"
+            _upload_stream(app, opened, options, tmp),
+            media_type="application/x-ndjson",
+            background=BackgroundTask(cleanup),
         )
 
     return app
@@ -252,6 +305,10 @@ class _Connection:
         self.metrics: Metrics = app.state.metrics
         self.gate: _Gate = app.state.gate
         self.host: ThreadHost | ProcessHost = app.state.host
+        self.rooms: RoomHub = app.state.rooms
+        self.pub: Publication | None = None  # the room this session publishes to
+        self.room_claim: str | None = None
+        self.room_splice_first = False  # a resumed stream's first chunk has no stuffing byte
         self.send_lock = asyncio.Lock()
         self.session: SessionHandle | None = None
         self.hello: Hello | None = None
@@ -292,8 +349,12 @@ class _Connection:
         await self._send(ErrorReply(code=code, message=message, seq=seq).model_dump_json())
 
     async def _close(self, code: int, reason: str) -> None:
+        # a client that is not reading (4009) cannot take the close frame either: do not wait
+        # for it (the connection's protocol then aborts the transport)
+        wait = 0.1 if code == CloseCode.NOT_READING else 1.0
+        self.metrics.sessions_closed.labels(code=str(int(code))).inc()
         with contextlib.suppress(Exception):
-            async with asyncio.timeout(1.0):
+            async with asyncio.timeout(wait):
                 await self.ws.close(code=code, reason=reason.encode()[:120].decode(errors="ignore"))
 
     # -- lifecycle -----------------------------------------------------------------------
@@ -313,6 +374,10 @@ class _Connection:
             log.exception("session %s failed", self.session_id)
             await self._close(CloseCode.INTERNAL_ERROR, "internal error")
         finally:
+            if self.pub is not None:
+                self.pub.leave()  # watchers get the end chunk and close 1000
+            elif self.room_claim is not None:
+                self.rooms.release(self.room_claim, self.session_id)
             if self.session is not None:
                 with contextlib.suppress(Exception):
                     await asyncio.shield(self.session.close())
@@ -321,6 +386,13 @@ class _Connection:
 
     async def _serve(self) -> None:
         hello = await self._receive_hello()
+        self.session_id = hello.resume.session_id if hello.resume is not None else uuid.uuid4().hex
+        if hello.room is not None:
+            if not await self.rooms.claim(hello.room, self.session_id):
+                await self._refuse(
+                    CloseCode.ROOM_BUSY, f"room {hello.room} already has a publisher", "room_busy"
+                )
+            self.room_claim = hello.room
         if not self.gate.try_enter():
             self.metrics.sessions_refused.labels(reason="busy").inc()
             raise _Closed(CloseCode.TRY_AGAIN_LATER, f"server has {self.gate.limit} sessions")
@@ -395,18 +467,28 @@ class _Connection:
     async def _start(self, hello: Hello) -> None:
         self.hello = hello
         self.spec = FrameSpec(
-            hello.frame.encoding, hello.frame.width, hello.frame.height, self.settings.max_pixels
+            hello.frame.encoding,
+            hello.frame.width,
+            hello.frame.height,
+            self.settings.max_pixels,
+            self.settings.max_jpeg_scans,
         )
         options = session_options(hello.fps, hello.fba, hello.calibration)
-        self.session = await self.host.open(uuid.uuid4().hex, options)
+        o = hello.outputs
+        reply = ReplyOptions(json_params=o.json_params, points=o.points, fap=o.fap, fba=o.fba,
+                             landmarks=o.landmarks)
+        try:
+            self.session = await self.host.open(uuid.uuid4().hex, options, self.spec, reply)
+        except ValueError as exc:  # the tracker refused an option: the calibration
+            field = "calibration" if hello.calibration is not None else "hello"
+            await self._refuse(CloseCode.BAD_HELLO, f"bad hello: {field}: {exc}", "bad_hello")
         header = b""
         if hello.resume is not None:
             r = hello.resume
-            self.session_id = r.session_id
             self.n_frames, self.n_dropped, self.last_seq = r.n_frames, r.n_dropped, r.last_seq
-            await self.session.resume()  # no header; the first chunk continues the client's file
+            # no header; the first chunk continues the client's file and its stream clock
+            await self.session.resume(r.fba_t0_ms, r.fba_next_pts_ms)
         else:
-            self.session_id = uuid.uuid4().hex
             header = await self.session.header()
         self.calibration = dict(hello.calibration) if hello.calibration else None
         fba = header if hello.outputs.fba else b""
@@ -422,6 +504,12 @@ class _Connection:
             idle_timeout_s=self.settings.idle_timeout_s,
         )
         await self._send(ready.model_dump_json(), fba)
+        if hello.room is not None:
+            fps = max(1, round(hello.fps * 16)) / 16  # what the stream codes
+            info = PublisherInfo(hello.room, self.session_id, fps, await self.session.fapu())
+            self.pub = self.rooms.publish(info)
+            self.room_claim = None
+            self.room_splice_first = hello.resume is not None
 
     async def _stream(self, hello: Hello) -> None:
         worker = asyncio.create_task(self._process_loop(hello))
@@ -513,7 +601,7 @@ class _Connection:
                 )
                 continue
             try:
-                check_payload(self.spec, payload)
+                width, height = check_payload(self.spec, payload)
             except FrameError as exc:
                 await self._error(exc.code, str(exc), seq)
                 continue
@@ -521,7 +609,7 @@ class _Connection:
             if self.pending_reset:
                 flags |= FrameFlag.RESET
                 self.pending_reset = False
-            frame = Frame(seq, flags, ts, bytes(payload), t_recv)
+            frame = Frame(seq, flags, ts, bytes(payload), t_recv, width * height)
             if hello.mode is Mode.LOSSLESS:
                 await self._put(frame, worker)
             else:
@@ -548,7 +636,9 @@ class _Connection:
     async def _process_loop(self, hello: Hello) -> None:
         period = 1.0 / self.settings.max_fps if self.settings.max_fps > 0 else 0.0
         next_start = 0.0
-        mode = str(hello.mode)
+        m = self.metrics
+        frames_metric = m.frames.labels(mode=str(hello.mode))
+        want_fba = hello.outputs.fba
         while True:
             if period:  # the per-session frame-rate limit: live drops, lossless slows down
                 wait = next_start - time.perf_counter()
@@ -558,63 +648,76 @@ class _Connection:
             if frame is None:
                 return
             next_start = time.perf_counter() + period
-            assert self.session is not None and self.spec is not None
+            assert self.session is not None
+            pub = self.pub
+            if pub is not None:
+                if pub.take_intra_request():  # a watcher joined: start it at an intra frame
+                    frame.flags |= FrameFlag.INTRA
+                frame.snapshot = pub.needs_snapshot
             try:
-                out = await self.session.track(self.spec, frame,
-                                               hello.outputs.points or hello.outputs.landmarks)
+                out = await self.session.track(frame)
             except FrameError as exc:
                 await self._error(exc.code, str(exc), frame.seq)
                 continue
             self.n_frames += 1
             self.last_seq = frame.seq
             self.last_ts_done = frame.timestamp_ms
-            m = self.metrics
-            m.frames.labels(mode=mode).inc()
+            frames_metric.inc()
             m.track_time.observe(out.track_ms / 1000.0)
             if out.reinit:
                 m.reinits.inc()
             latency_ms = (time.perf_counter() - frame.t_recv) * 1000.0
             m.latency.observe(latency_ms / 1000.0)
-            reply = self._reply(hello, frame, out.frame, latency_ms)
-            fba = out.frame.chunk if hello.outputs.fba else b""
-            await self._send(reply, fba)
-            cal = out.calibration
-            if cal is not None and cal != self.calibration:
-                self.calibration = cal
-                await self._send(CalibrationReply(calibration=cal).model_dump_json())
+            reply = self._reply(out, latency_ms)
+            await self._send(reply, out.chunk if want_fba else b"")
+            if pub is not None:
+                self._publish(pub, frame, out)
+            if out.calibration is not None:
+                self.calibration = out.calibration
+                await self._send(CalibrationReply(calibration=out.calibration).model_dump_json())
 
-    def _reply(self, hello: Hello, frame: Frame, sf: SessionFrame, latency_ms: float) -> str:
-        r = sf.result
-        o = hello.outputs
-        mesh = o.points or o.landmarks
-        d = r.to_json(with_points=mesh) if (o.json_params or mesh) else {}
-        reply = FrameReply(
-            seq=frame.seq,
-            timestamp_ms=frame.timestamp_ms,
-            status=str(r.status),
-            pose=d.get("pose") if o.json_params else None,  # type: ignore[arg-type]
-            action_units=d.get("action_units") if o.json_params else None,  # type: ignore[arg-type]
-            faps={str(k): v for k, v in sf.faps.items()} if (o.json_params or o.fap) else None,
-            error=d.get("error") if o.json_params else None,  # type: ignore[arg-type]
-            n_iters=r.n_iters if o.json_params else None,
-            converged=r.converged if o.json_params else None,
-            points=d.get("points") if o.points else None,  # type: ignore[arg-type]
-            landmarks=d.get("landmarks68") if o.landmarks else None,  # type: ignore[arg-type]
-            track_ms=round(sf.track_ms, 3),
-            latency_ms=round(latency_ms, 3),
-            n_dropped=self.n_dropped,
-            fba_bytes=len(sf.chunk) if o.fba else 0,
-            fba_tail=sf.tail.hex() if o.fba else "",
-            intra=sf.intra,
-            resume=ResumeState(
-                session_id=self.session_id,
-                n_frames=self.n_frames,
-                n_dropped=self.n_dropped,
-                last_seq=self.last_seq,
-                last_timestamp_ms=self.last_ts_done,
-            ),
+    def _publish(self, pub: Publication, frame: Frame, out: Served) -> None:
+        """Hand one frame to the room (never waits; see service.web.rooms)."""
+        chunk = out.chunk
+        if self.room_splice_first:  # the room splices at byte 1 of an intra chunk
+            chunk = b"\x7f" + chunk
+            self.room_splice_first = False
+        meta = {"seq": frame.seq, "timestamp_ms": frame.timestamp_ms, "status": out.status}
+        pub.frame(meta, chunk, out.intra, out.tail)
+        if (
+            pub.needs_snapshot
+            and out.status == "tracking"
+            and self.spec is not None
+            and self.spec.encoding is FrameEncoding.JPEG
+            and out.points
+        ):
+            width, height = image_size(FrameEncoding.JPEG, frame.payload)
+            pub.snapshot(
+                json.dumps(
+                    {
+                        "type": "snapshot",
+                        "jpeg_base64": base64.b64encode(frame.payload).decode("ascii"),
+                        "width": width,
+                        "height": height,
+                        "points": out.points,
+                    }
+                )
+            )
+
+    def _reply(self, out: Served, latency_ms: float) -> str:
+        """The frame reply: the compute side's JSON plus this connection's fields.
+
+        Equal to ``FrameReply.model_dump_json(exclude_none=True)``, without pydantic.
+        """
+        ts = "" if self.last_ts_done is None else f',"last_timestamp_ms":{self.last_ts_done}'
+        t0, next_pts = out.clock
+        return (
+            f'{out.reply_json},"latency_ms":{round(latency_ms, 3)!r},'
+            f'"n_dropped":{self.n_dropped},"resume":{{"session_id":{json.dumps(self.session_id)},'
+            f'"n_frames":{self.n_frames},"n_dropped":{self.n_dropped},'
+            f'"last_seq":{self.last_seq}{ts},"fba_t0_ms":{int(t0)},'
+            f'"fba_next_pts_ms":{float(next_pts)!r}}}}}'
         )
-        return reply.model_dump_json(exclude_none=True)
 
 
 def session_options(
@@ -675,21 +778,86 @@ _UPLOAD_OPENAPI: dict[str, Any] = {
 }
 
 
+def _key_of(headers: Any) -> str | None:
+    """The API key a request carries: ``X-API-Key``, ``Bearer`` or Basic (key as password)."""
+    key = headers.get("x-api-key")
+    if key is not None:
+        return str(key)
+    auth = str(headers.get("authorization", ""))
+    scheme, _, value = auth.partition(" ")
+    if scheme.lower() == "bearer":
+        return value.strip()
+    if scheme.lower() == "basic":
+        with contextlib.suppress(ValueError, UnicodeDecodeError):
+            return base64.b64decode(value.strip(), validate=True).decode().partition(":")[2]
+    return None
+
+
 def _check_http_key(settings: WebSettings, request: Request) -> None:
     if not settings.api_keys:
         return
-    key = request.headers.get("x-api-key")
-    auth = request.headers.get("authorization", "")
-    if key is None and auth.lower().startswith("bearer "):
-        key = auth[7:].strip()
-    if key not in settings.api_keys:
+    if _key_of(request.headers) not in settings.api_keys:
         raise HTTPException(401, "missing or unknown API key (X-API-Key header)")
+
+
+#: Paths :class:`DocsMetricsKey` protects (``FACETRACK_PROTECT_DOCS_METRICS``).
+PROTECTED_PATHS = ("/metrics", "/docs", "/redoc", "/openapi.json")
+
+
+class DocsMetricsKey:
+    """ASGI middleware: ``/metrics`` and the OpenAPI docs need an API key.
+
+    Any path equal to or under :data:`PROTECTED_PATHS` answers 401 (with
+    ``WWW-Authenticate: Basic``, so a browser asks for the key as a password) unless the
+    request carries an accepted key. Everything else passes through untouched.
+    """
+
+    def __init__(self, app: ASGIApp, api_keys: frozenset[str]) -> None:
+        self.app = app
+        self.api_keys = api_keys
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and _protected(scope.get("path", "")):
+            from starlette.datastructures import Headers
+
+            if _key_of(Headers(scope=scope)) not in self.api_keys:
+                response = JSONResponse(
+                    {"detail": "API key required (X-API-Key, Bearer, or Basic password)"},
+                    status_code=401,
+                    headers={"WWW-Authenticate": 'Basic realm="facetrack"'},
+                )
+                await response(scope, receive, send)
+                return
+        await self.app(scope, receive, send)
+
+
+def _protected(path: str) -> bool:
+    return any(path == p or path.startswith(p + "/") for p in PROTECTED_PATHS)
+
+
+def _timed_receive(receive: Receive, timeout_s: float) -> Receive:
+    """``receive`` that answers 408 when the client sends nothing for ``timeout_s``."""
+
+    async def timed() -> Any:
+        try:
+            async with asyncio.timeout(timeout_s):
+                return await receive()
+        except TimeoutError:
+            raise HTTPException(408, f"upload body stalled for {timeout_s:g} s") from None
+
+    return timed
 
 
 async def _save_upload(
     request: Request, folder: Path, settings: WebSettings
 ) -> tuple[list[Path], UploadOptions]:
-    """Write the uploaded files to ``folder``; returns their paths (in order) and options."""
+    """Write the uploaded files to ``folder``; returns their paths (in order) and options.
+
+    Raises
+    ------
+    HTTPException
+        413 (too large), 422 (bad options, no files), 408 (the body stalled).
+    """
     paths: list[Path] = []
     total = 0
     async with request.form(max_files=settings.max_upload_frames) as form:
@@ -717,28 +885,65 @@ async def _save_upload(
     return paths, options
 
 
+_Opened = tuple[UploadHandle, int | None, float, float, bytes]
+
+
+async def _open_upload(app: FastAPI, paths: list[Path], options: UploadOptions) -> _Opened | bytes:
+    """Open an upload's frames and session before the response starts.
+
+    Returns the job, frame count (or None), the video's fps, the fps used and the FBA header;
+    or one NDJSON error line (``bad_upload``, ``too_many_pixels``) when the files are not
+    a video or images the service tracks.
+
+    Raises
+    ------
+    HTTPException
+        422 when the options cannot be used (a calibration the tracker refuses).
+    """
+    settings: WebSettings = app.state.settings
+    host: ThreadHost | ProcessHost = app.state.host
+    if len(paths) == 1 and paths[0].suffix not in IMAGE_SUFFIXES:  # a video, by its content
+        with paths[0].open("rb") as f:
+            if sniff_upload(f.read(512)) is None:
+                return _line({"type": "error", "code": "bad_upload",
+                              "message": "not a video or image file (recognised: mp4/mov, "
+                              "mkv/webm, avi, mpeg, flv, ogg, y4m, gif, h264; jpeg, png, bmp, "
+                              "pgm/ppm, tiff)"})  # fmt: skip
+    try:
+        # decoding and tracking run where the sessions do (a compute process by default)
+        job, n_total, video_fps = await host.open_upload(
+            uuid.uuid4().hex, paths, settings.max_pixels
+        )
+    except FrameError as exc:
+        return _line({"type": "error", "code": str(exc.code), "message": str(exc)})
+    except ValueError as exc:
+        return _line({"type": "error", "code": "bad_upload", "message": str(exc)})
+    fps = options.fps or video_fps or 25.0
+    try:
+        header = await job.start(session_options(fps, options.fba, options.calibration))
+    except ValueError as exc:
+        with contextlib.suppress(Exception):
+            await asyncio.shield(job.close())
+        field = "calibration" if options.calibration is not None else "options"
+        raise HTTPException(422, f"bad options: {field}: {exc}") from None
+    except BaseException:
+        with contextlib.suppress(Exception):
+            await asyncio.shield(job.close())
+        raise
+    return job, n_total, video_fps, fps, header
+
+
 async def _upload_stream(
-    app: FastAPI, paths: list[Path], options: UploadOptions, tmp: tempfile.TemporaryDirectory[str]
+    app: FastAPI, opened: _Opened, options: UploadOptions, tmp: tempfile.TemporaryDirectory[str]
 ) -> AsyncIterator[bytes]:
     settings: WebSettings = app.state.settings
     metrics: Metrics = app.state.metrics
-    host: ThreadHost | ProcessHost = app.state.host
-    job: UploadHandle | None = None
+    job, n_total, _, fps, header = opened
     try:
-        try:
-            # decoding and tracking run where the sessions do (a compute process by default)
-            job, n_total, video_fps = await host.open_upload(
-                uuid.uuid4().hex, paths, settings.max_pixels
-            )
-        except (ValueError, FrameError) as exc:
-            yield _line({"type": "error", "code": "bad_upload", "message": str(exc)})
-            return
-        fps = options.fps or video_fps or 25.0
         limit = min(options.max_frames or settings.max_upload_frames, settings.max_upload_frames)
         if n_total is not None:
             n_total = min(n_total, limit)
-        opts = session_options(fps, options.fba, options.calibration)
-        chunks: deque[bytes] = deque([await job.start(opts)])
+        chunks: deque[bytes] = deque([header])
         yield _line(UploadProgress(n_done=0, n_total=n_total).model_dump())
         last_progress = time.perf_counter()
         i = 0
@@ -746,7 +951,10 @@ async def _upload_stream(
             try:
                 step = await job.step(i, fps, options.points or options.landmarks)
             except (ValueError, FrameError) as exc:
-                yield _line({"type": "error", "code": "bad_frame", "seq": i, "message": str(exc)})
+                # the WebSocket's codes (too_many_pixels, undecodable, ...); bad_frame else
+                code = str(exc.code) if isinstance(exc, FrameError) else "bad_frame"
+                metrics.frame_errors.labels(code=code).inc()
+                yield _line({"type": "error", "seq": i, "code": code, "message": str(exc)})
                 i += 1
                 continue
             if step is None:
@@ -787,9 +995,8 @@ async def _upload_stream(
         metrics.compute_lost.inc()
         yield _line({"type": "error", "code": "compute_lost", "message": str(exc)})
     finally:
-        if job is not None:
-            with contextlib.suppress(Exception):
-                await asyncio.shield(job.close())  # releases the VideoCapture
+        with contextlib.suppress(Exception):
+            await asyncio.shield(job.close())  # releases the VideoCapture
         tmp.cleanup()
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -56,6 +57,17 @@ class WebSettings:
     compute_threads : int
         Threads per worker process that run decode + track + encode off the event loop
         (``thread``).
+    detect_processes : int
+        ``process`` compute: 1 (default) starts one more compute process, at CPU priority
+        ``detect_nice``, for the expensive frames: a session moves there while its tracker
+        looks for a face (its first frames, a lost face) or while its frames exceed
+        ``heavy_pixels``, so a detection never delays other sessions' frames; 0: every frame
+        is computed in the session's own process.
+    detect_nice : int
+        Niceness added to the detection process (0-19; default 10).
+    heavy_pixels : int
+        Frames of more pixels than this (width x height) are computed in the detection
+        process (default 1,000,000: above 1280x720 = 921,600).
     max_upload_bytes : int
         Largest HTTP upload (all files together).
     max_upload_frames : int
@@ -67,6 +79,40 @@ class WebSettings:
         feeding the compute processes; more only with ``thread`` compute).
     host, port : str, int
         Where ``facetrack serve`` listens.
+    max_header_bytes : int
+        Largest request line + headers of an HTTP request (also a WebSocket handshake);
+        more is answered 431 and the connection closed (``facetrack serve``'s protocol).
+    header_timeout_s : float
+        The request line and headers must arrive within this many seconds of the connection
+        opening (or of the previous response's end); else 408 and close (slowloris, idle
+        connections without a request).
+    body_timeout_s : float
+        An upload whose body sends nothing for this long is answered 408.
+    max_jpeg_scans : int
+        Most scans of a progressive JPEG frame (each costs a pass over the whole image);
+        more is refused with ``too_complex``.
+    protect_docs_metrics : bool
+        ``/metrics``, ``/docs``, ``/redoc`` and ``/openapi.json`` need an API key too (when
+        ``api_keys`` is set): ``X-API-Key``, ``Authorization: Bearer`` or HTTP Basic with the
+        key as password (what a browser prompts for). ``/healthz`` and ``/readyz`` are
+        always open.
+    ws_send_buffer_bytes : int
+        Kernel send buffer of each WebSocket connection (``SO_SNDBUF``; 0: the kernel's
+        autotuning, up to 4 MiB): what a client that stops reading can hold.
+    max_watchers : int
+        Room watchers (``/v1/rooms/{room}``) per worker process; more get close 1013.
+    max_watcher_queue : int
+        Frames queued for one watcher before it counts as too slow: its queued frames are
+        dropped and it restarts at the next intra frame.
+    allowed_origins : frozenset of str
+        Browser Origins (``scheme://host[:port]``, comma separated) allowed to open WebSockets
+        and make CORS requests; empty: any. Requests without an Origin header and from the
+        service's own origin are always allowed.
+    rooms_redis_url : str or None
+        ``redis://host:port/db``: relay rooms through Redis pub/sub so publishers and
+        watchers may be on different replicas; None: rooms are local to the process.
+    ssl_certfile, ssl_keyfile : Path or None
+        Serve HTTPS/WSS (``facetrack serve``); both or neither.
     """
 
     api_keys: frozenset[str] = field(default_factory=frozenset)
@@ -81,12 +127,27 @@ class WebSettings:
     compute: str = "process"
     compute_processes: int = 0
     compute_threads: int = 1
+    detect_processes: int = 1
+    detect_nice: int = 10
+    heavy_pixels: int = 1_000_000
     max_upload_bytes: int = 512 * 1024 * 1024
     max_upload_frames: int = 100_000
     model_path: Path | None = None
     workers: int = 1
     host: str = "127.0.0.1"
     port: int = 8000
+    max_header_bytes: int = 64 * 1024
+    header_timeout_s: float = 10.0
+    body_timeout_s: float = 30.0
+    max_jpeg_scans: int = 16
+    protect_docs_metrics: bool = False
+    ws_send_buffer_bytes: int = 256 * 1024
+    max_watchers: int = 256
+    max_watcher_queue: int = 50
+    allowed_origins: frozenset[str] = field(default_factory=frozenset)
+    rooms_redis_url: str | None = None
+    ssl_certfile: Path | None = None
+    ssl_keyfile: Path | None = None
 
     def __post_init__(self) -> None:
         for name in (
@@ -98,18 +159,41 @@ class WebSettings:
             "max_upload_bytes",
             "max_upload_frames",
             "workers",
+            "max_header_bytes",
+            "max_jpeg_scans",
+            "max_watchers",
+            "max_watcher_queue",
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"FACETRACK_{name.upper()} must be at least 1")
+        if self.ws_send_buffer_bytes < 0:
+            raise ValueError("FACETRACK_WS_SEND_BUFFER_BYTES must be 0 (autotuning) or more")
+        if self.detect_processes not in (0, 1):
+            raise ValueError("FACETRACK_DETECT_PROCESSES must be 0 or 1")
+        if not 0 <= self.detect_nice <= 19:
+            raise ValueError("FACETRACK_DETECT_NICE must be 0-19")
+        if self.heavy_pixels < 1:
+            raise ValueError("FACETRACK_HEAVY_PIXELS must be at least 1")
         if self.compute_processes < 0:
             raise ValueError("FACETRACK_COMPUTE_PROCESSES must be 0 (one per CPU) or more")
-        for name in ("idle_timeout_s", "send_timeout_s"):
+        for name in ("idle_timeout_s", "send_timeout_s", "header_timeout_s", "body_timeout_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"FACETRACK_{name.upper()} must be positive")
         if self.compute not in ("thread", "process"):
             raise ValueError("FACETRACK_COMPUTE must be 'thread' or 'process'")
         if self.max_fps < 0:
             raise ValueError("FACETRACK_MAX_FPS must be 0 (unlimited) or positive")
+        for origin in self.allowed_origins:
+            if origin != "*" and not _ORIGIN.match(origin):
+                raise ValueError(
+                    f"FACETRACK_ALLOWED_ORIGINS: {origin!r} is not an origin "
+                    "(scheme://host[:port], no path)"
+                )
+        if (self.ssl_certfile is None) != (self.ssl_keyfile is None):
+            raise ValueError("FACETRACK_SSL_CERTFILE and FACETRACK_SSL_KEYFILE go together")
+
+
+_ORIGIN = re.compile(r"^[a-z][a-z0-9+.-]*://[^/\s?#]+$")
 
 
 def settings_from_env(environ: Mapping[str, str] | None = None) -> WebSettings:
@@ -135,14 +219,18 @@ def settings_from_env(environ: Mapping[str, str] | None = None) -> WebSettings:
         try:
             if f.name == "api_keys":
                 kwargs[f.name] = frozenset(k.strip() for k in raw.split(",") if k.strip())
-            elif f.name == "model_path":
+            elif f.name == "allowed_origins":
+                kwargs[f.name] = frozenset(
+                    k.strip().rstrip("/").lower() for k in raw.split(",") if k.strip()
+                )
+            elif f.name in ("model_path", "ssl_certfile", "ssl_keyfile"):
                 kwargs[f.name] = Path(raw)
-            elif f.name == "ws_deflate":
+            elif f.type in ("bool", bool):
                 low = raw.strip().lower()
                 if low not in ("1", "true", "yes", "on", "0", "false", "no", "off"):
                     raise ValueError("expected 1/true/yes/on or 0/false/no/off")
                 kwargs[f.name] = low in ("1", "true", "yes", "on")
-            elif f.name in ("host", "compute"):
+            elif f.name in ("host", "compute", "rooms_redis_url"):
                 kwargs[f.name] = raw
             elif f.name.endswith("_s") or f.name == "max_fps":
                 kwargs[f.name] = float(raw)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import re
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -20,6 +21,17 @@ ROOT = Path(__file__).resolve().parents[2]
 DOCKER = ROOT / "docker"
 K8S = DOCKER / "k8s"
 K8S_FILES = sorted(p for p in K8S.glob("*.yaml") if p.name != "kustomization.yaml")
+
+
+def _tool(name: str) -> str | None:
+    """A linter on PATH, or installed beside this Python (the dev extras put hadolint and
+    kubernetes-validate into the venv, which `.venv/bin/python -m pytest` has no PATH to)."""
+    beside = Path(sys.executable).parent / name
+    return shutil.which(name) or (str(beside) if beside.exists() else None)
+
+
+HADOLINT = _tool("hadolint")
+KUBERNETES_VALIDATE = _tool("kubernetes-validate")
 
 
 def _dockerfile() -> str:
@@ -66,10 +78,10 @@ def test_dockerfile_copies_no_data_or_models():
         assert "data" not in line and "model" not in line, line
 
 
-@pytest.mark.skipif(shutil.which("hadolint") is None, reason="hadolint not installed")
+@pytest.mark.skipif(HADOLINT is None, reason="hadolint not installed")
 def test_hadolint_clean():
     r = subprocess.run(
-        ["hadolint", str(DOCKER / "Dockerfile")], capture_output=True, text=True, check=False
+        [HADOLINT, str(DOCKER / "Dockerfile")], capture_output=True, text=True, check=False
     )
     assert r.returncode == 0, r.stdout + r.stderr
     assert r.stdout.strip() == ""
@@ -162,12 +174,10 @@ def test_k8s_configmap_names_only_facetrack_settings():
     assert set(_kind("ConfigMap")["data"]) <= known
 
 
-@pytest.mark.skipif(
-    shutil.which("kubernetes-validate") is None, reason="kubernetes-validate not installed"
-)
+@pytest.mark.skipif(KUBERNETES_VALIDATE is None, reason="kubernetes-validate not installed")
 def test_k8s_manifests_validate_against_the_api_schemas():
     r = subprocess.run(
-        ["kubernetes-validate", "--strict", *map(str, K8S_FILES)],
+        [KUBERNETES_VALIDATE, "--strict", *map(str, K8S_FILES)],
         capture_output=True,
         text=True,
         check=False,
