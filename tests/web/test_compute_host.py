@@ -57,7 +57,8 @@ def test_session_state_moves_exactly(model, jpegs, move_at):
 def _pydantic_reply(fr: Frame, sf, track_ms: float, o: ReplyOptions) -> dict:
     """The reply as the event loop built it before (FrameReply), as the oracle."""
     r = sf.result
-    d = r.to_json(with_points=o.points) if (o.json_params or o.points) else {}
+    mesh = o.points or o.landmarks
+    d = r.to_json(with_points=mesh) if (o.json_params or mesh) else {}
     reply = FrameReply(
         seq=fr.seq,
         timestamp_ms=fr.timestamp_ms,
@@ -69,6 +70,7 @@ def _pydantic_reply(fr: Frame, sf, track_ms: float, o: ReplyOptions) -> dict:
         n_iters=r.n_iters if o.json_params else None,
         converged=r.converged if o.json_params else None,
         points=d.get("points") if o.points else None,
+        landmarks=d.get("landmarks68") if o.landmarks else None,
         track_ms=round(track_ms, 3),
         latency_ms=1.25,
         n_dropped=3,
@@ -85,7 +87,7 @@ def _pydantic_reply(fr: Frame, sf, track_ms: float, o: ReplyOptions) -> dict:
 @pytest.mark.parametrize(
     "outputs",
     [ReplyOptions(), ReplyOptions(points=True), ReplyOptions(json_params=False, fap=True),
-     ReplyOptions(json_params=False, fba=False)],
+     ReplyOptions(json_params=False, fba=False), ReplyOptions(landmarks=True)],
 )
 def test_rendered_reply_equals_the_protocol_model(model, jpegs, outputs):
     """The compute side's JSON plus the event loop's fields (``_Connection._reply``) equals
