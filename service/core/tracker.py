@@ -416,7 +416,10 @@ class Tracker:
         head = m.heads.get("ibug68")
         if m.refiner is None or head is None:
             return th, m.quality.predict(phi), len(m.stages), None
-        lms, df = m.refiner.refine(frame[0], m.spec, frame[1], head.points(m.geom, th))
+        g = m.geom
+        _, _, lms0 = _read_out(th, g._flat_mean, g._flat_basis,  # type: ignore[attr-defined]
+                               head.anchors, head.offsets)  # head.points, compiled
+        lms, df = m.refiner.refine(frame[0], m.spec, frame[1], lms0)
         err = m.quality.predict(phi, np.sqrt((df * df).sum(axis=1)))
         return th, err, len(m.stages), lms if self.options.refine_landmarks else None
 

@@ -22,7 +22,7 @@ from service.core.features import (
     sample_descriptors,
 )
 from service.core.sdm import run_cascade, run_cascade_reference
-from service.core.tracker import Tracker
+from service.core.tracker import Tracker, TrackerOptions
 from service.core.video import read_frames
 
 SPEC = FrameSpec()
@@ -124,7 +124,8 @@ def test_compiled_cascade_equals_the_stage_by_stage_reference(model, clip_frames
 def test_result_read_out_equals_the_geometry_and_markup_head(model, clip_frames):
     from service.core.face import N_POSE, project_points
 
-    tr = Tracker(model)
+    # the markup head's read-out (a model's landmark refinement moves the points further)
+    tr = Tracker(model, TrackerOptions(refine_landmarks=False))
     head = model.heads["ibug68"]
     for k, img in enumerate(clip_frames[:10]):
         r = tr.track(img, k * 40)
