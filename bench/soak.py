@@ -119,7 +119,13 @@ async def honest(url: str, jpegs: list[bytes], stats: Stats, until: float, rng: 
         if code != 1000 or not got_end:
             stats.honest_errors.append(f"closed {code}, end reply {got_end}")
             return
-        decode(b"".join(chunks))  # the stream the session got is a valid FBA file
+        try:
+            decode(b"".join(chunks))  # the stream the session got is a valid FBA file
+        except Exception:
+            dump = Path(tempfile.gettempdir()) / f"soak-fail-{id(chunks):x}.fba"
+            dump.write_bytes(b"".join(chunks))
+            stats.honest_errors.append(f"FBA stream does not decode (saved to {dump})")
+            raise
         stats.sessions += 1
     except Exception as exc:  # any failure of an honest session is counted
         stats.honest_errors.append(f"{type(exc).__name__}: {exc}")

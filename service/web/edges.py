@@ -21,9 +21,9 @@ drain: a client that stopped reading keeps its descriptor and megabytes of kerne
       (``FACETRACK_WS_SEND_BUFFER_BYTES``, 256 KiB; Linux doubles it): replies are a few kB
       per frame, and a client that stops reading holds at most that much kernel memory
       before its send timeout (4009) starts;
-    - when the app ends a session but its close frame could not be written (the client
-      stopped reading: close 4009), the transport is aborted at once (the kernel drops the
-      queued data and sends a reset);
+    - when the app closes a session while its client is not reading (close 4009: the write
+      buffer is over its high-water mark), or ends it without its close frame getting out,
+      the transport is aborted at once (the kernel drops the queued data and sends a reset);
     - when the close frame was sent, the connection is closed when the client answers it or
       after ``close_timeout`` (uvicorn's 10 s); if unsent data remains then, it is aborted.
     - a keepalive ping left unanswered for ``ws_ping_timeout`` (20 s) aborts as well.
@@ -53,6 +53,8 @@ log = logging.getLogger("facetrack.edges")
 #: After a 408/431 answer the connection is half-closed and the client's further data is
 #: read and dropped for at most this long; then it is aborted.
 LINGER_S = 2.0
+#: The service's close code for a client that does not read its replies.
+NOT_READING = 4009
 
 
 @functools.cache
@@ -202,7 +204,16 @@ class WebSocketProtocol(WebSocketsSansIOProtocol):
             self.transport.close()
 
     async def send(self, message: Any) -> None:
-        """Uvicorn's send; after a close frame, close or abort when the handshake times out."""
+        """Uvicorn's send; after a close frame, close or abort when the handshake times out.
+
+        A close 4009 (the client is not reading) while the transport's buffer is over its
+        high-water mark aborts at once: the close frame could never be written.
+        """
+        if (message.get("type") == "websocket.close" and message.get("code") == NOT_READING
+                and self.handshake_complete and not self.writable.is_set()
+                and not self._lost):  # fmt: skip
+            self._abort("close requested while the client is not reading")
+            return
         await super().send(message)
         if message.get("type") == "websocket.close" and self.close_timer is not None:
             self.close_timer.cancel()
