@@ -475,7 +475,8 @@ class _Connection:
         )
         options = session_options(hello.fps, hello.fba, hello.calibration)
         o = hello.outputs
-        reply = ReplyOptions(json_params=o.json_params, points=o.points, fap=o.fap, fba=o.fba)
+        reply = ReplyOptions(json_params=o.json_params, points=o.points, fap=o.fap, fba=o.fba,
+                             landmarks=o.landmarks)
         try:
             self.session = await self.host.open(uuid.uuid4().hex, options, self.spec, reply)
         except ValueError as exc:  # the tracker refused an option: the calibration
@@ -757,6 +758,7 @@ class UploadOptions(BaseModel):
     fba: FbaOptions = Field(default_factory=FbaOptions)
     calibration: dict[str, Any] | None = None
     points: bool = Field(default=False, description="Include the projected mesh points.")
+    landmarks: bool = Field(default=False, description="Include the 68 iBUG points (landmarks).")
     max_frames: int | None = Field(default=None, ge=1, description="Track at most this many.")
 
 
@@ -957,7 +959,7 @@ async def _upload_stream(
         i = 0
         while i < limit:
             try:
-                step = await job.step(i, fps, options.points)
+                step = await job.step(i, fps, options.points or options.landmarks)
             except (ValueError, FrameError) as exc:
                 # the WebSocket's codes (too_many_pixels, undecodable, ...); bad_frame else
                 code = str(exc.code) if isinstance(exc, FrameError) else "bad_frame"
@@ -969,7 +971,12 @@ async def _upload_stream(
                 break
             metrics.frames.labels(mode="upload").inc()
             chunks.append(step.chunk)
-            d = step.result.to_json(with_points=options.points)
+            d = step.result.to_json(with_points=options.points or options.landmarks)
+            if options.landmarks:
+                d["landmarks"] = d.get("landmarks68")
+            if not options.points:
+                d.pop("points", None)
+                d.pop("landmarks68", None)
             d.update(
                 type="frame",
                 seq=i,
