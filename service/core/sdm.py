@@ -242,6 +242,7 @@ def train_cascade(
     *,
     eval_vertices: NDArray[np.int64],
     progress: Callable[[str], None] | None = None,
+    samples_out: dict | None = None,
 ) -> tuple[list[SdmStage], list[dict[str, float]], tuple[NDArray[np.float32], NDArray]]:
     """Train the cascade; ridge strength per stage chosen on held-out persons.
 
@@ -253,6 +254,10 @@ def train_cascade(
         model's inter-ocular distance).
     final : (features (n, D) float32, errors (n,) float64)
         Each sample's last-stage input features and its true point error after the cascade.
+
+    ``samples_out``, when given, receives each sample's image index (``"img"``), final
+    parameters (``"theta"``), face frame (``"frames"``: float16 maps, affine) and whether it
+    belongs to a validation person (``"is_val"``).
     """
     n_img = len(greys)
     samples: list[_Sample] = []
@@ -317,6 +322,11 @@ def train_cascade(
         [_point_error(geom, final[j : j + 1], gt[j : j + 1], eval_vertices) for j in
          range(len(samples))]
     )
+    if samples_out is not None:  # what the read-out refinement and quality training need
+        samples_out["img"] = np.array([s.img for s in samples])
+        samples_out["theta"] = final
+        samples_out["frames"] = [s.frame for s in samples]
+        samples_out["is_val"] = is_val
     return stages, report, (x_final, errors)
 
 

@@ -136,6 +136,7 @@ class ReplyOptions:
     points: bool = False
     fap: bool = False
     fba: bool = True
+    landmarks: bool = False  # the 68 iBUG points (outputs.landmarks)
 
 
 class Served(NamedTuple):
@@ -210,6 +211,8 @@ def frame_reply_json(frame: Frame, sf: SessionFrame, track_ms: float, o: ReplyOp
         d["converged"] = bool(r.converged)
     if o.points:
         d["points"] = np.round(r.points, 2).tolist()
+    if o.landmarks and r.landmarks.shape[0]:
+        d["landmarks"] = np.round(r.landmarks, 2).tolist()
     d["track_ms"] = round(track_ms, 3)
     d["fba_bytes"] = len(sf.chunk) if o.fba else 0
     d["fba_tail"] = sf.tail.hex() if o.fba else ""

@@ -240,6 +240,7 @@ function startSession() {
   state.session = session;
   session.addEventListener("ready", (e) => {
     state.connected = true;
+    if (state.far.source === "own") $("farState").textContent = "your session's FBA stream (loopback)";
     setConn(`session ${e.detail.session_id.slice(0, 8)}${room ? ` → room ${room}` : ""}`, "ok");
   });
   session.addEventListener("reconnecting", (e) => {
@@ -340,6 +341,7 @@ async function start() {
     capturing = true;
     scheduleFrame();
     $("stop").disabled = false;
+    $("download").disabled = false;
   } catch (exc) {
     log(`could not start: ${exc && exc.reason ? `${exc.code} ${exc.reason}` : exc}`);
     $("start").disabled = false;
@@ -362,6 +364,15 @@ async function stop() {
   setConn("ended");
 }
 
+$("download").addEventListener("click", () => {
+  if (!session) return;
+  const url = URL.createObjectURL(new Blob([session.fbaBytes()], { type: "application/octet-stream" }));
+  const a = document.createElement("a");
+  a.href = url;
+  a.download = "facetrack.fba";
+  a.click();
+  setTimeout(() => URL.revokeObjectURL(url), 1000);
+});
 $("start").addEventListener("click", start);
 $("stop").addEventListener("click", stop);
 window.facetrackStop = stop;
