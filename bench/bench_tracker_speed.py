@@ -165,7 +165,14 @@ def profile(model, frames, jpgs, n_rounds: int = 3) -> dict[str, float]:
             st.offsets, spec.cell_offsets_first, spec.cell, spec.grid, np.float32(spec.clip),
             *((SU.start, SU.stop) if fixed else (0, 0))))
     phi = sdm.run_cascade(greys[starts[0][0]], lg, spec, stages, starts[0][1])[1]
-    out["fit quality"] = timed(lambda k, th: model.quality.predict(phi))
+    refiner, head = getattr(model, "refiner", None), model.heads.get("ibug68")
+    if refiner is None or head is None:
+        out["fit quality"] = timed(lambda k, th: model.quality.predict(phi))
+    else:  # the format-3 model: iBUG-68 refinement on the last frame, then the quality
+        out["landmark refinement"] = timed(lambda k, th: refiner.refine(
+            maps[k], spec, frames_grey[k][1], head.points(model.geom, th)))
+        corr = np.zeros(len(head.anchors))
+        out["fit quality"] = timed(lambda k, th: model.quality.predict(phi, corr))
     out["result (113 vertices, 68 read-out points)"] = timed(
         lambda k, th: tr._result(tr._status, k, th, 0.01, len(stages), 1.0))
     tr2 = Tracker(model, TrackerOptions(), calibration_in=tr.calibration())
