@@ -189,17 +189,17 @@ class TrackingSession:
         """Run the per-frame paths once on synthetic frames, for a fresh process.
 
         The tracking cascade, the fit-quality model, the FAP mapping (feature map, FAPU), the
-        FBA encoder and the face finder each pay a first-call cost (page faults over the model's arrays,
-        caches, lazy imports): tens of ms. A compute process calls this before it reports
-        ready, so its first sessions' first tracked frames are not slow.
+        FBA encoder and the face finder each pay a first-call cost (page faults over the
+        model's arrays, caches, lazy imports): tens of ms. A compute process calls this before
+        it reports ready, so its first sessions' first tracked frames are not slow.
         """
         s = TrackingSession(model)
         s.header()
         t = s._tracker
         grey = np.full((480, 640), 127, np.uint8)
         theta = t._start(model.pose_from_box(320.0, 240.0, 200.0, 0.0))
-        th, err, n = t._fit(grey, theta)
-        s._map_faps(t._result(TrackStatus.TRACKING, 0, th, err, n, 0.0))
+        fit = t._fit(grey, theta)  # (theta, error, iterations, ...)
+        s._map_faps(t._result(TrackStatus.TRACKING, 0, fit[0], fit[1], fit[2], 0.0))
         s._encoder.encode_frame({})
         t.detect(np.full((480, 640, 3), 127, np.uint8))  # the face finder (cascade, skin)
 

@@ -835,7 +835,10 @@ def _child_main(conn: Any, model_path: Path | None, nice: int = 0) -> None:
     # never build: the parent does that (a child that cannot load dies, and the parent's
     # start() sees ComputeLost)
     _MODEL = load_model(model_path if model_path is not None else default_model_path())
-    TrackingSession.warm_up(_MODEL)
+    try:
+        TrackingSession.warm_up(_MODEL)
+    except Exception:  # only a first-frame cost is at stake: never fail to start for it
+        log.exception("compute process warm-up failed (serving without it)")
     while True:
         try:
             cid, fn, args = pickle.loads(conn.recv_bytes())

@@ -46,3 +46,8 @@ def test_session_imports_no_web_library():
         "import service.session\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_warm_up_runs_on_the_model(model):
+    """The compute processes' warm-up (every per-frame path on synthetic frames) runs."""
+    TrackingSession.warm_up(model)
