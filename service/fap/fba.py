@@ -884,12 +884,23 @@ class _BitWriter:
         return data
 
 
-#: Worst case of the bits that follow a frame: a P frame header ``0 01 0`` has 2 zeros
-#: before its first 1; intra headers start with 1, stuffing with ``0 1``.
-_WORST_CONTINUATION = (0, 0, 1) + (1,) * 11
+#: The bits that may follow a frame: a P frame header ``0 01 ...`` has 2 zeros before its
+#: first 1; or stuffing then a start code (an intra plane's ``00 00 01 BB``, the end code
+#: ``00 00 01 B1``), whose 23 zeros follow the stuffing's ``0`` directly when the frame ends
+#: one bit short of a byte boundary (see :func:`_continuations`).
+_P_HEADER_CONTINUATION = (0, 0, 1) + (1,) * 11
 
 
-def _lookahead_safe(bits: Sequence[int], seg_ends: Sequence[tuple[int, int]]) -> bool:
+def _continuations(end_bit: int) -> tuple[tuple[int, ...], ...]:
+    """What the decoder's look-ahead may read after a frame ending at bit ``end_bit`` of a byte."""
+    n = end_bit % 8
+    start_code = (0,) + (1,) * (7 - n) + (0,) * 23 + (1,)
+    return _P_HEADER_CONTINUATION, start_code[:14]
+
+
+def _lookahead_safe(
+    bits: Sequence[int], seg_ends: Sequence[tuple[int, int]], start_bit: int = 0
+) -> bool:
     """Tell whether the decoder's 14-bit look-ahead after each segment meets no stuffing.
 
     Parameters
@@ -898,14 +909,19 @@ def _lookahead_safe(bits: Sequence[int], seg_ends: Sequence[tuple[int, int]]) ->
         The frame's bits.
     seg_ends : sequence of (int, int)
         ``(end position in bits, zero run at the end)`` of each arithmetic segment.
+    start_bit : int
+        Position of the frame's first bit within its byte (0-7): where the frame ends
+        decides how the stuffing before a following start code looks.
     """
-    for end, run in seg_ends:
+    conts = _continuations(start_bit + len(bits))
+    for end, run0 in seg_ends:
         tail = list(bits[end : end + 14])
-        tail += _WORST_CONTINUATION[: 14 - len(tail)]
-        for b in tail:
-            if run == 22:
-                return False
-            run = run + 1 if b == 0 else 0
+        for cont in conts:
+            run = run0
+            for b in tail + list(cont[: 14 - len(tail)]):
+                if run == 22:
+                    return False
+                run = run + 1 if b == 0 else 0
     return True
 
 
@@ -1246,7 +1262,8 @@ class FbaEncoder:
             enc.encode_adaptive(model, dq - st.p_min[i])
             st.prev[i] += _dequant(dq, _QP[i] * q)
         fb.segment(enc)
-        if not _lookahead_safe(fb.bits, fb.seg_ends):
+        start = 0 if self.options.plane_start_codes == "all" else self._writer.n_acc
+        if not _lookahead_safe(fb.bits, fb.seg_ends, start):
             return None  # the intra frame that replaces it re-creates every model
         return fb
 
@@ -1342,7 +1359,8 @@ class FbaEncoder:
                 enc.encode_uniform(qv - st.i_min[i], st.i_max[i] - st.i_min[i] + 1)
                 st.prev[i] = _dequant(qv, _QP[i] * q)
             fb.segment(enc)
-            if _lookahead_safe(fb.bits, fb.seg_ends):
+            start = 0 if opts.plane_start_codes != "none" else self._writer.n_acc
+            if _lookahead_safe(fb.bits, fb.seg_ends, start):
                 st.n_intra = saved.n_intra + 1
                 self._state = st
                 if self._n_p_seen >= _MIN_P_FOR_ADAPT:
