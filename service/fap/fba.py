@@ -922,6 +922,8 @@ def _lookahead_safe(
                 if run == 22:
                     return False
                 run = run + 1 if b == 0 else 0
+            if run == 22:  # the decoder then wants a stuffing '1' that is not there
+                return False
     return True
 
 

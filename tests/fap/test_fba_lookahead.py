@@ -10,7 +10,7 @@ continuation too; these streams, with intra frames and ends at random points, al
 import numpy as np
 import pytest
 
-from service.fap.fba import EncoderOptions, FbaEncoder, _continuations, decode
+from service.fap.fba import EncoderOptions, FbaEncoder, _continuations, _lookahead_safe, decode
 
 
 def test_start_code_continuation_after_a_frame_one_bit_short_of_a_byte():
@@ -18,6 +18,16 @@ def test_start_code_continuation_after_a_frame_one_bit_short_of_a_byte():
     assert p_header[:3] == (0, 0, 1)
     assert start_code == (0,) * 14  # stuffing '0', then the start code's zeros
     assert _continuations(0)[1][:8] == (0, 1, 1, 1, 1, 1, 1, 1)
+
+
+def test_check_sees_a_start_code_after_a_frame_one_bit_short_of_a_byte():
+    # a frame of 15 bits whose segment ends with 8 zeros: stuffing '0' + 13 start-code zeros
+    bits = [1] * 7 + [0] * 8
+    assert not _lookahead_safe(bits, [(15, 8)], start_bit=0)
+    # one bit more and the stuffing has a '1' before the start code: safe
+    assert _lookahead_safe([1] * 8 + [0] * 8, [(16, 8)], start_bit=0)
+    # fewer trailing zeros: the 14-bit window cannot reach 22
+    assert _lookahead_safe([1] * 12 + [0] * 3, [(15, 3)], start_bit=0)
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -34,7 +44,8 @@ def test_random_intra_frames_and_ends_decode(seed):
             if rng.random() < 0.05:
                 values[3:] = rng.integers(-3000, 3001, 66)
             t += int(rng.choice([40, 40, 80, 120, 1000]))
-            chunks.append(enc.encode_frame({f: int(values[f]) for f in range(3, 69)},
-                                           force_intra=bool(rng.random() < 0.2), pts_ms=t))  # fmt: skip
+            faps = {f: int(values[f]) for f in range(3, 69)}
+            intra = bool(rng.random() < 0.2)
+            chunks.append(enc.encode_frame(faps, force_intra=intra, pts_ms=t))
         chunks.append(enc.end())
         decode(b"".join(chunks))
