@@ -169,6 +169,7 @@ class WebSocketProtocol(WebSocketsSansIOProtocol):
                  _loop: asyncio.AbstractEventLoop | None = None) -> None:  # fmt: skip
         super().__init__(config, server_state, app_state, _loop)
         self._lost = False
+        self._draining = False
         self.send_buffer_bytes = edge_settings().ws_send_buffer_bytes
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
@@ -182,6 +183,36 @@ class WebSocketProtocol(WebSocketsSansIOProtocol):
         if sock is not None and self.send_buffer_bytes:
             with contextlib.suppress(OSError):
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.send_buffer_bytes)
+
+    def handle_parser_exception(self) -> None:
+        """A frame the protocol refuses (1009 over ``max_size``, a protocol error).
+
+        uvicorn writes the close frame and closes the transport at once; while the client is
+        still sending its oversized message, that close resets the connection, and a reset
+        can discard the close frame before the client reads it. Here the close frame is
+        written, the sending side half-closed, and what the client still sends is read and
+        dropped until it closes, for at most ``LINGER_S``.
+        """
+        assert self.conn.close_sent is not None
+        code, reason = self.conn.close_sent.code, self.conn.close_sent.reason
+        self.queue.put_nowait({"type": "websocket.disconnect", "code": code, "reason": reason})
+        self.transport.write(b"".join(self.conn.data_to_send()))
+        self.close_sent = True
+        self._draining = True
+        with contextlib.suppress(OSError, RuntimeError, NotImplementedError):
+            if self.transport.can_write_eof():
+                self.transport.write_eof()
+        self.loop.call_later(LINGER_S, self._drain_over)
+
+    def data_received(self, data: bytes) -> None:
+        """Uvicorn's, except after a refused frame: then the data is dropped unread."""
+        if self._draining:
+            return
+        super().data_received(data)
+
+    def _drain_over(self) -> None:
+        if not self._lost:
+            self.transport.abort()
 
     def connection_lost(self, exc: Exception | None) -> None:
         """Stop the timers; uvicorn's bookkeeping."""

@@ -383,7 +383,13 @@ def test_server_shutdown_mid_stream_leaves_a_valid_fba(tmp_path):
                 server.ws_url, src, mode="lossless", paced=True, fba_path=fba, max_reconnects=2
             )  # fmt: skip
         )
-        await asyncio.sleep(0.8)
+        # stop the server mid-stream: once a few frames are served (not after a fixed sleep,
+        # which a slow machine may spend on the first frame's detection)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not task.done():
+            if await asyncio.to_thread(server.metric, "facetrack_frames_total") >= 8:
+                break
+            await asyncio.sleep(0.1)
         server.proc.terminate()
         with pytest.raises(SessionClosed):
             await asyncio.wait_for(task, 30)
