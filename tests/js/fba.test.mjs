@@ -64,7 +64,9 @@ for (const name of realStreams) {
       if (f.hex) dec.push(hexBytes(f.hex));
       const planes = dec.nextAll({ tail: f.tail });
       assert.ok(planes.length >= 1 && planes.length <= 2, `chunk ${k}: ${planes.length} planes`);
-      assert.equal(planes[planes.length - 1].is_intra, f.intra, `chunk ${k}`);
+      // `intra` tells whether the chunk starts with an intra plane (a splice point); a repeat
+      // plane before it may be P while the frame itself had to be coded intra
+      assert.equal(planes[0].is_intra, f.intra, `chunk ${k}`);
       got.push(...planes.map(formatFrame));
     });
     dec.push(hexBytes(chunks.end));
