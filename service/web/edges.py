@@ -202,7 +202,12 @@ class WebSocketProtocol(WebSocketsSansIOProtocol):
         with contextlib.suppress(OSError, RuntimeError, NotImplementedError):
             if self.transport.can_write_eof():
                 self.transport.write_eof()
-        self.loop.call_later(LINGER_S, self._drain_over)
+        # Held as the close timer: uvicorn closes the transport as soon as the app returns
+        # unless a close timer is pending, and a close with the client's data still unread
+        # sends a reset, which can discard the close frame before the client reads it.
+        if self.close_timer is not None:
+            self.close_timer.cancel()
+        self.close_timer = self.loop.call_later(LINGER_S, self._drain_over)
 
     def data_received(self, data: bytes) -> None:
         """Uvicorn's, except after a refused frame: then the data is dropped unread."""
@@ -211,6 +216,7 @@ class WebSocketProtocol(WebSocketsSansIOProtocol):
         super().data_received(data)
 
     def _drain_over(self) -> None:
+        self.close_timer = None
         if not self._lost:
             self.transport.abort()
 

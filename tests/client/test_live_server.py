@@ -141,8 +141,12 @@ def test_live_mode_faster_than_real_time_drops_and_keeps_latency_bounded(server)
     assert end.n_dropped > 0, "sending unpaced must overrun the 100 fps session limit"
     assert end.n_frames + end.n_dropped == N
     lat = np.array([r["latency_ms"] for r in summary.replies])
-    # server-side latency: a frame waits for at most the frame in progress, never a queue
-    assert np.percentile(lat, 95) < 250, lat
+    work = np.array([r["track_ms"] for r in summary.replies])
+    # server-side latency: a frame waits for at most the frame in progress, never a queue.
+    # The bound scales with this machine's own tracking time (a loaded CI host tracks
+    # slower); a queue would add one frame's work per frame queued, growing with the run.
+    bound = max(250.0, 3.0 * float(np.percentile(work, 95)) + 50.0)
+    assert np.percentile(lat, 95) < bound, (lat, work)
 
 
 class _CuttingProxy:

@@ -323,3 +323,38 @@ def test_close_row(live_server, tmp_path, code):
     case = CLOSE_CASES[code]
     got = case(live_server, tmp_path) if code == 1012 else case(live_server)
     assert got == code
+
+
+def _masked(opcode: int, payload: bytes, length: int | None = None) -> bytes:
+    """A client frame's bytes (masked); ``length`` may claim more than ``payload`` holds."""
+    n = len(payload) if length is None else length
+    mask = os.urandom(4)
+    size = bytes([0x80 | 127]) + struct.pack(">Q", n)
+    body = bytes(b ^ mask[i % 4] for i, b in enumerate(payload))
+    return bytes([0x80 | opcode]) + size + mask + body
+
+
+def test_1009_client_still_sending_is_not_reset(live_server):
+    """After a 1009 the server reads and drops what the client still sends: it neither resets
+    the connection (a reset can discard the close frame before the client reads it) nor stops
+    reading while the session's app ends, and the client then reads the close frame."""
+    limit = int(LIVE_ENV["FACETRACK_MAX_MESSAGE_BYTES"])
+    with socket.create_connection(("127.0.0.1", live_server.port), timeout=10) as s:
+        s.sendall(b"GET /v1/track HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\n"
+                  b"Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+                  b"Sec-WebSocket-Version: 13\r\n\r\n")  # fmt: skip
+        got = b""
+        while b"\r\n\r\n" not in got:
+            got += s.recv(4096)
+        assert got.startswith(b"HTTP/1.1 101"), got[:100]
+        got = got.split(b"\r\n\r\n", 1)[1]
+        s.sendall(_masked(0x1, hello().encode()))
+        s.sendall(_masked(0x2, b"\0" * 65536, length=limit + 1))
+        time.sleep(1.0)  # the server has refused the message and its app has returned
+        s.sendall(b"\0" * (1 << 20))  # the rest of the message, still coming: no reset
+        s.shutdown(socket.SHUT_WR)
+        while chunk := s.recv(65536):
+            got += chunk
+    close_at = got.rfind(b"\x88")
+    assert close_at >= 0, got[-200:]
+    assert struct.unpack(">H", got[close_at + 2:close_at + 4])[0] == 1009
