@@ -22,11 +22,13 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import io
 import json
 import os
 import random
 import socket
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -37,10 +39,12 @@ import httpx
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
+from client.api import TrackClient  # noqa: E402
 from service.fap.fba import decode  # noqa: E402
-from service.web.protocol import pack_frame  # noqa: E402
+from service.web.protocol import ErrorReply, pack_frame  # noqa: E402
 from tests.client.conftest import start_server, stop_server  # noqa: E402
 from tests.web.crafted import png_bomb, repeated_scan_jpeg  # noqa: E402
 from tests.web.helpers import jpeg_header  # noqa: E402
@@ -73,57 +77,48 @@ class Stats:
         self.sessions = 0
         self.frames = 0
         self.replies = 0
+        self.reconnects = 0
         self.honest_errors: list[str] = []
         self.bad_inputs: dict[str, int] = {}
-        self.rss: list[tuple[float, int]] = []
+        self.rss: list[tuple[float, dict[str, int]]] = []
+        self.restarts: list[dict[str, object]] = []
 
 
 async def honest(url: str, jpegs: list[bytes], stats: Stats, until: float, rng: random.Random):
-    """One honest session; returns when it ended (well or not)."""
+    """One honest session through the sample client (``TrackClient``, which resumes after a
+    1011/1012 on any replica); returns when it ended (well or not)."""
     duration = rng.uniform(20, 60)
-    chunks: list[bytes] = []
-    got_end = False
+    fba = io.BytesIO()
     try:
-        async with connect(url, max_size=None, open_timeout=30) as ws:
-            await ws.send(hello(fps=25))
-            ready = json.loads(await ws.recv())
-            if ready.get("type") != "ready":
-                stats.honest_errors.append(f"no ready: {ready}")
-                return
+        client = TrackClient(url, frame={"encoding": "jpeg"}, mode="live", fps=25, api_key=KEY,
+                             fba_file=fba, max_reconnects=20, open_timeout_s=30)  # fmt: skip
+        async with client:
 
             async def reader() -> None:
-                nonlocal got_end
-                async for msg in ws:
-                    if isinstance(msg, bytes):
-                        chunks.append(msg)
-                        continue
-                    d = json.loads(msg)
-                    if d["type"] == "frame":
-                        stats.replies += 1
-                    elif d["type"] == "error":
-                        stats.honest_errors.append(f"error reply: {d}")
-                    elif d["type"] == "end":
-                        got_end = True
+                async for ev in client.events():
+                    if isinstance(ev, ErrorReply):
+                        stats.honest_errors.append(f"error reply: {ev.model_dump()}")
 
             task = asyncio.create_task(reader())
             t0 = time.monotonic()
             k = 0
             while time.monotonic() - t0 < duration and time.monotonic() < until:
-                await ws.send(pack_frame(k, 1 + k * 40, jpegs[k % len(jpegs)]))
+                await client.send(jpegs[k % len(jpegs)], 1 + k * 40)
                 stats.frames += 1
                 k += 1
                 await asyncio.sleep(max(0.0, t0 + k * 0.04 - time.monotonic()))
-            await ws.send(json.dumps({"type": "end"}))
+            end = await client.end(timeout_s=60)
             await asyncio.wait_for(task, 30)
-            code = ws.close_code
-        if code != 1000 or not got_end:
-            stats.honest_errors.append(f"closed {code}, end reply {got_end}")
-            return
+        stats.replies += client.stats.n_replies
+        stats.reconnects += client.stats.n_reconnects
+        if end.n_frames != client.stats.n_replies:
+            stats.honest_errors.append(f"end says {end.n_frames} frames, got "
+                                       f"{client.stats.n_replies} replies")  # fmt: skip
         try:
-            decode(b"".join(chunks))  # the stream the session got is a valid FBA file
+            decode(fba.getvalue())  # the stream the session got is a valid FBA file
         except Exception:
-            dump = Path(tempfile.gettempdir()) / f"soak-fail-{id(chunks):x}.fba"
-            dump.write_bytes(b"".join(chunks))
+            dump = Path(tempfile.gettempdir()) / f"soak-fail-{id(fba):x}.fba"
+            dump.write_bytes(fba.getvalue())
             stats.honest_errors.append(f"FBA stream does not decode (saved to {dump})")
             raise
         stats.sessions += 1
@@ -224,20 +219,185 @@ async def bad_loop(server, jpegs, stats, until, every: float) -> None:
         stats.bad_inputs[kind] = stats.bad_inputs.get(kind, 0) + 1
 
 
-async def rss_loop(server, stats, until) -> None:
+# -- where it runs: a local ``facetrack serve`` or the compose stack ---------------------------
+
+
+def _tree_rss_kib(pid: int) -> int:
+    """Resident memory of a process and all its descendants (from /proc)."""
+    total, todo = 0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            for line in Path(f"/proc/{p}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1])
+            for task in Path(f"/proc/{p}/task").iterdir():
+                todo += [int(c) for c in (task / "children").read_text().split()]
+        except OSError:  # exited meanwhile
+            continue
+    return total
+
+
+class LocalTarget:
+    """One ``facetrack serve`` on loopback (one worker, a compute process per CPU)."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.server = start_server(tmp, **SERVER_ENV)
+        self.ws_url, self.http_url, self.port = (self.server.ws_url, self.server.http_url,
+                                                 self.server.port)  # fmt: skip
+        self.replicas = ["server"]
+
+    def rss_kib(self) -> dict[str, int]:
+        return {"server": self.server.rss_kib()}
+
+    def metrics(self) -> list[str]:
+        return [httpx.get(self.http_url + "/metrics", timeout=5).text]
+
+    def restart(self, name: str) -> None:
+        raise SystemExit("--restart-at needs --stack (a replica to restart)")
+
+    def close(self) -> None:
+        stop_server(self.server)
+
+
+class StackTarget:
+    """The compose stack (docker/compose.yaml): nginx in front of ``replicas`` replicas.
+
+    Needs dockerd and the image (``bash docker/build_local.sh all`` provides both)."""
+
+    PROJECT = "facetrack-soak"
+
+    def __init__(self, replicas: int) -> None:
+        from service.settings import data_dir, model_dir
+
+        self.port = _free_port()
+        self.env = {**os.environ, **SERVER_ENV, "FACETRACK_HTTP_PORT": str(self.port),
+                    "FACETRACK_HOST_DATA_DIR": str(data_dir().resolve())}  # fmt: skip
+        if (model_dir() / "default.npz").is_file():  # the host's model: no build in the stack
+            self.env.setdefault("FACETRACK_MODELS", str(model_dir().resolve()))
+        self.compose("down", "-v", "--remove-orphans", check=False)
+        self.compose("up", "-d", "--scale", f"app={replicas}", timeout=1800)
+        ids = self.compose("ps", "-q", "app").stdout.split()
+        self.replicas = sorted(self._inspect(i, "{{.Name}}").lstrip("/") for i in ids)
+        for c in self.replicas:
+            self.wait_healthy(c)
+        self.ws_url = f"ws://127.0.0.1:{self.port}/v1/track"
+        self.http_url = f"http://127.0.0.1:{self.port}"
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            with contextlib.suppress(httpx.HTTPError):
+                if httpx.get(self.http_url + "/readyz", timeout=2).status_code == 200:
+                    break
+            time.sleep(0.5)
+
+    def compose(self, *args: str, check: bool = True, timeout: float = 600):
+        cmd = ["docker-compose", "-p", self.PROJECT, "-f", str(ROOT / "docker/compose.yaml"),
+               *args]  # fmt: skip
+        return subprocess.run(cmd, env=self.env, check=check, timeout=timeout,
+                              capture_output=True, text=True)  # fmt: skip
+
+    @staticmethod
+    def _inspect(container: str, fmt: str) -> str:
+        out = subprocess.run(["docker", "inspect", "-f", fmt, container], capture_output=True,
+                             text=True, check=False)  # fmt: skip
+        return out.stdout.strip()
+
+    def wait_healthy(self, container: str, timeout: float = 240) -> float:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            if self._inspect(container, "{{.State.Health.Status}}") == "healthy":
+                return time.monotonic() - t0
+            time.sleep(0.5)
+        raise RuntimeError(f"{container} not healthy after {timeout} s")
+
+    def rss_kib(self) -> dict[str, int]:
+        out = {}
+        for c in self.replicas:
+            pid = int(self._inspect(c, "{{.State.Pid}}") or 0)
+            out[c] = _tree_rss_kib(pid) if pid else 0
+        return out
+
+    def metrics(self) -> list[str]:
+        texts = []
+        for c in self.replicas:
+            ip = self._inspect(c, "{{range .NetworkSettings.Networks}}{{.IPAddress}}{{end}}")
+            with contextlib.suppress(httpx.HTTPError):
+                texts.append(httpx.get(f"http://{ip}:8000/metrics", timeout=5).text)
+        return texts
+
+    def restart(self, name: str) -> float:
+        """``docker restart`` (SIGTERM: its sessions close 1012 and resume elsewhere);
+        returns the seconds until it is healthy again."""
+        t0 = time.monotonic()
+        subprocess.run(["docker", "restart", "--time", "20", name], check=True,
+                       capture_output=True)  # fmt: skip
+        return time.monotonic() - t0 + self.wait_healthy(name)
+
+    def close(self) -> None:
+        self.compose("down", "-v", "--remove-orphans", "--timeout", "20", check=False)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+SERVER_ENV = {"FACETRACK_API_KEYS": KEY, "FACETRACK_MAX_FPS": "60",
+              "FACETRACK_SEND_TIMEOUT_S": "2", "FACETRACK_IDLE_TIMEOUT_S": "10",
+              "FACETRACK_MAX_MESSAGE_BYTES": str(4 << 20)}  # fmt: skip
+
+
+async def rss_loop(target, stats, until) -> None:
     t0 = time.monotonic()
     while time.monotonic() < until:
-        stats.rss.append((time.monotonic() - t0, server.rss_kib()))
+        stats.rss.append((time.monotonic() - t0, await asyncio.to_thread(target.rss_kib)))
         await asyncio.sleep(5)
 
 
-async def run(server, args, jpegs) -> Stats:
+async def restart_loop(target, stats, t_start: float, at_s: float | None) -> None:
+    if at_s is None:
+        return
+    await asyncio.sleep(max(0.0, t_start + at_s - time.monotonic()))
+    name = target.replicas[0]
+    t = time.monotonic() - t_start
+    back_s = await asyncio.to_thread(target.restart, name)
+    stats.restarts.append({"replica": name, "at_s": round(t, 1), "healthy_after_s":
+                           round(back_s, 1)})  # fmt: skip
+
+
+async def run(target, args, jpegs) -> Stats:
     stats = Stats()
-    until = time.monotonic() + args.minutes * 60
-    tasks = [honest_slot(server.ws_url, jpegs, stats, until, seed) for seed in range(args.sessions)]
-    tasks += [bad_loop(server, jpegs, stats, until, args.bad_every), rss_loop(server, stats, until)]
+    t_start = time.monotonic()
+    until = t_start + args.minutes * 60
+    url = target.ws_url
+    tasks = [honest_slot(url, jpegs, stats, until, seed) for seed in range(args.sessions)]
+    tasks += [bad_loop(target, jpegs, stats, until, args.bad_every),
+              rss_loop(target, stats, until), restart_loop(target, stats, t_start,
+                                                           args.restart_at)]  # fmt: skip
     await asyncio.gather(*tasks)
     return stats
+
+
+def growth(stats: Stats, warmup: float) -> dict[str, dict[str, float | None]]:
+    """Per process tree: mean RSS of the last minute over the mean of the minute after warm-up
+    (for a restarted replica, warm-up counts from its restart)."""
+    restarted = {r["replica"]: r["at_s"] + r["healthy_after_s"] for r in stats.restarts}
+    out = {}
+    names = stats.rss[0][1].keys() if stats.rss else []
+    t_last = stats.rss[-1][0] if stats.rss else 0
+    for name in names:
+        t0 = restarted.get(name, 0.0) + warmup
+        base = [r[name] for t, r in stats.rss if t0 <= t < t0 + 60 and r.get(name)]
+        last = [r[name] for t, r in stats.rss if t >= t_last - 60 and r.get(name)]
+        g = (statistics.mean(last) / statistics.mean(base) - 1) * 100 if base and last else None
+        out[name] = {
+            "rss_mib_warm": round(statistics.mean(base) / 1024, 1) if base else None,
+            "rss_mib_last_minute": round(statistics.mean(last) / 1024, 1) if last else None,
+            "rss_mib_max": round(max(r.get(name, 0) for _, r in stats.rss) / 1024, 1),
+            "rss_growth_pct": round(g, 2) if g is not None else None,
+        }  # fmt: skip
+    return out
 
 
 def main() -> int:
@@ -246,36 +406,44 @@ def main() -> int:
     ap.add_argument("--sessions", type=int, default=16)
     ap.add_argument("--bad-every", type=float, default=3.0)
     ap.add_argument("--warmup", type=float, default=120.0, help="seconds before the baseline")
+    ap.add_argument("--stack", type=int, metavar="REPLICAS", default=0,
+                    help="run against the compose stack with this many replicas (nginx in "
+                         "front), not a local server")  # fmt: skip
+    ap.add_argument(
+        "--restart-at",
+        type=float,
+        metavar="S",
+        help="restart the first replica this many seconds in (--stack)",
+    )
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     jpegs = clip_jpegs()
-    tmp = Path(tempfile.mkdtemp(prefix="facetrack-soak-"))
-    server = start_server(tmp, FACETRACK_API_KEYS=KEY, FACETRACK_MAX_FPS="60",
-                          FACETRACK_SEND_TIMEOUT_S="2", FACETRACK_IDLE_TIMEOUT_S="10",
-                          FACETRACK_MAX_MESSAGE_BYTES=str(4 << 20))  # fmt: skip
-    t0 = time.monotonic()
     load0 = os.getloadavg()[0]
+    if args.stack:
+        target = StackTarget(args.stack)
+    else:
+        if args.restart_at is not None:
+            ap.error("--restart-at needs --stack")
+        target = LocalTarget(Path(tempfile.mkdtemp(prefix="facetrack-soak-")))
+    t0 = time.monotonic()
     try:
-        stats = asyncio.run(run(server, args, jpegs))
-        errors_metric = httpx.get(server.http_url + "/metrics", timeout=5).text
+        stats = asyncio.run(run(target, args, jpegs))
+        metrics = target.metrics()
     finally:
-        stop_server(server)
+        target.close()
     wall = time.monotonic() - t0
-    base = [r for t, r in stats.rss if args.warmup <= t < args.warmup + 60]
-    last = [r for t, r in stats.rss if t >= stats.rss[-1][0] - 60]
-    growth = (statistics.mean(last) / statistics.mean(base) - 1) * 100 if base and last else None
-    closed = [ln for ln in errors_metric.splitlines()
+    closed = [ln for text in metrics for ln in text.splitlines()
               if ln.startswith("facetrack_sessions_closed_total{")]  # fmt: skip
     out = {
+        "where": f"compose stack, {args.stack} replicas behind nginx" if args.stack
+        else "local facetrack serve",
         "minutes": args.minutes, "sessions": args.sessions, "wall_s": round(wall, 1),
         "load_start": load0, "load_end": os.getloadavg()[0],
         "honest_sessions_completed": stats.sessions, "frames_sent": stats.frames,
-        "frame_replies": stats.replies, "honest_errors": len(stats.honest_errors),
+        "frame_replies": stats.replies, "reconnects": stats.reconnects,
+        "honest_errors": len(stats.honest_errors),
         "honest_error_samples": stats.honest_errors[:10], "bad_inputs": stats.bad_inputs,
-        "rss_mib_warm": round(statistics.mean(base) / 1024, 1) if base else None,
-        "rss_mib_last_minute": round(statistics.mean(last) / 1024, 1) if last else None,
-        "rss_mib_max": round(max(r for _, r in stats.rss) / 1024, 1),
-        "rss_growth_pct": round(growth, 2) if growth is not None else None,
+        "restarts": stats.restarts, "memory": growth(stats, args.warmup),
         "server_closes": closed,
     }  # fmt: skip
     print(json.dumps(out, indent=2))

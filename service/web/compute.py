@@ -48,7 +48,7 @@ import numpy as np
 from service.core.types import AU_NAMES
 from service.session import SessionFrame, SessionOptions, TrackingSession
 
-from .frames import FrameError, FrameSpec, decode_payload
+from .frames import FrameError, FrameSpec, decode_payload, still_size
 from .protocol import ErrorCode, FrameEncoding, FrameFlag
 
 __all__ = [
@@ -307,7 +307,15 @@ def frames_of(
             enc = FrameEncoding.PNG if data[:4] == b"\x89PNG" else FrameEncoding.JPEG
             try:
                 if enc is FrameEncoding.JPEG and data[:2] != b"\xff\xd8":
-                    img = cv2.imread(str(p), cv2.IMREAD_COLOR)  # bmp, pgm, tiff
+                    # bmp, pgm/ppm, tiff: the header's size is checked before decoding
+                    size = still_size(data)
+                    if size is None:
+                        raise FrameError(ErrorCode.UNDECODABLE, "not a readable image header")
+                    w, h = size
+                    if w * h > max_pixels:
+                        why = f"image is {w}x{h}; max_pixels is {max_pixels}"
+                        raise FrameError(ErrorCode.TOO_MANY_PIXELS, why)
+                    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
                     if img is None or img.shape[0] * img.shape[1] > max_pixels:
                         raise FrameError(ErrorCode.UNDECODABLE, "not readable within max_pixels")
                     yield img

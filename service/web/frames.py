@@ -474,3 +474,54 @@ def sniff_upload(head: bytes) -> str | None:
     if len(head) > 376 and head[0] == head[188] == head[376] == 0x47:  # MPEG-TS packets
         return "video"
     return None
+
+
+def _pnm_size(data: bytes) -> tuple[int, int] | None:
+    """Width and height of a binary or ASCII PNM (P1-P6) header."""
+    fields: list[bytes] = []
+    for line in data[:4096].split(b"\n"):
+        fields += line.split(b"#", 1)[0].split()
+        if len(fields) >= 3:
+            break
+    if len(fields) >= 3 and fields[1].isdigit() and fields[2].isdigit():
+        return int(fields[1]), int(fields[2])
+    return None
+
+
+def _tiff_size(data: bytes) -> tuple[int, int] | None:
+    """Width and height of a TIFF's first image (tags 256, 257 of its first IFD)."""
+    e = "<" if data[:2] == b"II" else ">"
+    if len(data) < 8:
+        return None
+    (ifd,) = struct.unpack(e + "I", data[4:8])
+    if ifd + 2 > len(data):
+        return None
+    (n,) = struct.unpack(e + "H", data[ifd : ifd + 2])
+    size: dict[int, int] = {}
+    for k in range(min(n, 512)):
+        at = ifd + 2 + 12 * k
+        if at + 12 > len(data):
+            break
+        tag, typ, count = struct.unpack(e + "HHI", data[at : at + 8])
+        if tag in (256, 257) and count == 1 and typ in (3, 4):
+            fmt = e + ("H" if typ == 3 else "I")
+            size[tag] = struct.unpack(fmt, data[at + 8 : at + 8 + struct.calcsize(fmt)])[0]
+    if 256 in size and 257 in size:
+        return size[256], size[257]
+    return None
+
+
+def still_size(data: bytes) -> tuple[int, int] | None:
+    """Width and height a BMP, PNM (pgm/ppm/pbm) or TIFF header claims, without decoding.
+
+    None when ``data`` is none of these or its header cannot be read, so an upload checks
+    ``max_pixels`` before OpenCV allocates or decodes anything.
+    """
+    if data[:2] == b"BM" and len(data) >= 26:
+        w, h = struct.unpack("<ii", data[18:26])
+        return abs(w), abs(h)  # a negative height: a top-down bitmap
+    if len(data) >= 2 and data[:1] == b"P" and data[1:2] in b"123456":
+        return _pnm_size(data)
+    if data[:4] in (b"II*\x00", b"MM\x00*"):
+        return _tiff_size(data)
+    return None

@@ -2,13 +2,22 @@
 
 from __future__ import annotations
 
+import struct
+
 import cv2
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.web.frames import FrameError, FrameSpec, check_payload, decode_payload, image_size
+from service.web.frames import (
+    FrameError,
+    FrameSpec,
+    check_payload,
+    decode_payload,
+    image_size,
+    still_size,
+)
 from service.web.protocol import ErrorCode, FrameEncoding, pack_frame, unpack_frame
 
 from .helpers import jpeg_header, png_header
@@ -86,3 +95,33 @@ def test_decode_to_grey_while_tracking():
     assert decode_payload(raw, g.tobytes()).shape == (48, 64, 3)
     raw_bgr = FrameSpec(FrameEncoding.BGR, 64, 48, 1 << 20)
     assert decode_payload(raw_bgr, IMG.tobytes(), colour=False).shape == (48, 64, 3)
+
+
+@pytest.mark.parametrize("ext", [".bmp", ".pgm", ".ppm", ".tif"])
+def test_still_size_from_real_encoders(ext):
+    img = IMG[..., 0] if ext == ".pgm" else IMG
+    assert still_size(cv2.imencode(ext, img)[1].tobytes()) == (64, 48)
+
+
+def _bmp_header(w: int, h: int) -> bytes:
+    info = struct.pack("<IiiHHIIiiII", 40, w, h, 1, 24, 0, 0, 2835, 2835, 0, 0)
+    return b"BM" + struct.pack("<IHHI", 14 + 40, 0, 0, 54) + info
+
+
+def _tiff_header(w: int, h: int, order: str = "<") -> bytes:
+    entries = [(256, 4, 1, w), (257, 4, 1, h), (258, 3, 1, 8), (259, 3, 1, 1)]
+    ifd = struct.pack(order + "H", len(entries))
+    ifd += b"".join(struct.pack(order + "HHII", *e) for e in entries) + b"\0" * 4
+    magic = b"II*\x00" if order == "<" else b"MM\x00*"
+    return magic + struct.pack(order + "I", 8) + ifd
+
+
+@pytest.mark.parametrize("header", [_bmp_header(30000, -30000), b"P6\n# c\n30000 30000\n255\n",
+                                    _tiff_header(30000, 30000), _tiff_header(30000, 30000, ">")])
+def test_still_headers_claiming_huge_sizes_are_read_without_decoding(header):
+    assert still_size(header + b"\0" * 64) == (30000, 30000)
+
+
+def test_still_size_of_other_bytes_is_none():
+    for data in (b"", b"BM", b"P7 1 2", b"II*\x00\xff\xff\xff\xff", b"hello world"):
+        assert still_size(data) is None

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import json
+import struct
 
 import cv2
 import pytest
@@ -126,3 +127,20 @@ def test_upload_landmarks_option_adds_the_68_ibug_points(app_factory, clip_frame
         assert len(x["landmarks"]) == 68 and all(len(p) == 2 for p in x["landmarks"])
         assert "points" not in x and "landmarks68" not in x
     assert all("landmarks" not in x for x in _lines(plain) if x["type"] == "frame")
+
+
+def test_upload_still_headers_are_checked_before_decoding(app_factory, clip_frames):
+    """A BMP/PNM/TIFF claiming more than max_pixels is refused from its header (the same code
+    as the WebSocket's), a readable one is tracked, an unreadable one is undecodable."""
+    good = cv2.imencode(".bmp", clip_frames[0])[1].tobytes()
+    huge_bmp = b"BM" + bytes(16) + struct.pack("<ii", 30000, 30000) + bytes(64)
+    huge_tif = b"II*\x00" + struct.pack("<IH", 8, 2) + struct.pack("<HHII", 256, 4, 1, 30000) \
+        + struct.pack("<HHII", 257, 4, 1, 30000) + bytes(4)
+    files = [("files", ("a.bmp", good, "image/bmp")), ("files", ("b.bmp", huge_bmp, "image/bmp")),
+             ("files", ("c.tif", huge_tif, "image/tiff")),
+             ("files", ("d.pgm", b"P5 garbage", "image/x-portable-graymap"))]  # fmt: skip
+    with TestClient(app_factory()) as c:
+        r = c.post("/v1/track/file", files=files, data={"options": json.dumps({"fps": 10})})
+    got = [(x["type"], x.get("code")) for x in _lines(r) if x["type"] in ("frame", "error")]
+    assert got == [("frame", None), ("error", "too_many_pixels"), ("error", "too_many_pixels"),
+                   ("error", "undecodable")]  # fmt: skip
