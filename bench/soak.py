@@ -45,7 +45,7 @@ sys.path.insert(0, str(ROOT))
 from client.api import TrackClient  # noqa: E402
 from service.fap.fba import decode  # noqa: E402
 from service.web.protocol import ErrorReply, pack_frame  # noqa: E402
-from tests.client.conftest import start_server, stop_server  # noqa: E402
+from tests.client.conftest import start_server, stop_server, tree_rss_kib  # noqa: E402
 from tests.web.crafted import png_bomb, repeated_scan_jpeg  # noqa: E402
 from tests.web.helpers import jpeg_header  # noqa: E402
 
@@ -222,22 +222,6 @@ async def bad_loop(server, jpegs, stats, until, every: float) -> None:
 # -- where it runs: a local ``facetrack serve`` or the compose stack ---------------------------
 
 
-def _tree_rss_kib(pid: int) -> int:
-    """Resident memory of a process and all its descendants (from /proc)."""
-    total, todo = 0, [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            for line in Path(f"/proc/{p}/status").read_text().splitlines():
-                if line.startswith("VmRSS:"):
-                    total += int(line.split()[1])
-            for task in Path(f"/proc/{p}/task").iterdir():
-                todo += [int(c) for c in (task / "children").read_text().split()]
-        except OSError:  # exited meanwhile
-            continue
-    return total
-
-
 class LocalTarget:
     """One ``facetrack serve`` on loopback (one worker, a compute process per CPU)."""
 
@@ -314,7 +298,7 @@ class StackTarget:
         out = {}
         for c in self.replicas:
             pid = int(self._inspect(c, "{{.State.Pid}}") or 0)
-            out[c] = _tree_rss_kib(pid) if pid else 0
+            out[c] = tree_rss_kib(pid) if pid else 0
         return out
 
     def metrics(self) -> list[str]:

@@ -21,6 +21,22 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def tree_rss_kib(pid: int) -> int:
+    """Resident memory (KiB) of a process and all its descendants, from /proc."""
+    total, todo = 0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            for line in Path(f"/proc/{p}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1])
+            for task in Path(f"/proc/{p}/task").iterdir():
+                todo += [int(c) for c in (task / "children").read_text().split()]
+        except OSError:  # exited meanwhile
+            continue
+    return total
+
+
 class Server:
     def __init__(self, proc: subprocess.Popen, port: int, log) -> None:
         self.log = log
@@ -31,18 +47,7 @@ class Server:
 
     def rss_kib(self) -> int:
         """Resident memory of the server's whole process tree (workers, compute processes)."""
-        total, todo = 0, [self.proc.pid]
-        while todo:
-            pid = todo.pop()
-            try:
-                for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-                    if line.startswith("VmRSS:"):
-                        total += int(line.split()[1])
-                for task in Path(f"/proc/{pid}/task").iterdir():
-                    todo += [int(c) for c in (task / "children").read_text().split()]
-            except OSError:  # exited meanwhile
-                continue
-        return total
+        return tree_rss_kib(self.proc.pid)
 
     def metric(self, name: str) -> float:
         text = httpx.get(self.http_url + "/metrics", timeout=5).text
