@@ -198,19 +198,7 @@ def face_frame(
     # pixel 2 i, so after n levels u' = u / 2^n
     for _ in range(n):
         roi = cv2.pyrDown(roi)
-    # image -> roi (level n): p' = f (p - o);  frame = (lin / f) p' + t
-    lin = _frame_linear(spec, rz, k)
-    centre = np.array([spec.size / 2.0, spec.size / 2.0 + spec.centre_y * spec.ref_scale])
-    o = np.array([x0, y0], dtype=np.float64)
-    a_roi = np.empty((2, 3))
-    a_roi[:, :2] = lin / f
-    a_roi[:, 2] = centre - lin @ (np.array([tx, ty]) - o)
-    frame = cv2.warpAffine(roi, a_roi, (spec.size, spec.size), flags=cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_REPLICATE)
-    a_full = np.empty((2, 3))
-    a_full[:, :2] = lin
-    a_full[:, 2] = centre - lin @ np.array([tx, ty])
-    return frame.astype(np.float32), a_full
+    return _warp_region(roi, spec, rz, k, f, (tx, ty), (x0, y0))
 
 
 def face_frame_reference(
@@ -239,19 +227,28 @@ def face_frame_reference(
     while k * 2**n < 0.75 and min(roi.shape) >= 8:
         roi = cv2.pyrDown(roi)
         n += 1
-    f = 0.5**n
+    return _warp_region(roi, spec, rz, k, 0.5**n, (tx, ty), (x0, y0))
+
+
+def _warp_region(
+    roi: NDArray[np.uint8], spec: FrameSpec, rz: float, k: float, f: float,
+    t: tuple[float, float], origin: tuple[int, int],
+) -> tuple[NDArray[np.float32], NDArray[np.float64]]:
+    """The face frame from a grey region reduced by ``f``, its pixel (0, 0) at ``origin``.
+
+    Returns the frame and the full-image affine (image -> frame).
+    """
+    # image -> roi (reduced): p' = f (p - o);  frame = (lin / f) p' + c - lin t
     lin = _frame_linear(spec, rz, k)
     centre = np.array([spec.size / 2.0, spec.size / 2.0 + spec.centre_y * spec.ref_scale])
-    # image -> roi (level n): p' = f (p - o);  frame = (lin / f) p' + t
-    o = np.array([x0, y0], dtype=np.float64)
     a_roi = np.empty((2, 3))
     a_roi[:, :2] = lin / f
-    a_roi[:, 2] = centre - lin @ (np.array([tx, ty]) - o)
+    a_roi[:, 2] = centre - lin @ (np.array(t) - np.array(origin, dtype=np.float64))
     frame = cv2.warpAffine(roi, a_roi, (spec.size, spec.size), flags=cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_REPLICATE)
     a_full = np.empty((2, 3))
     a_full[:, :2] = lin
-    a_full[:, 2] = centre - lin @ np.array([tx, ty])
+    a_full[:, 2] = centre - lin @ np.array(t)
     return frame.astype(np.float32), a_full
 
 
