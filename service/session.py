@@ -122,6 +122,7 @@ class TrackingSession:
         self._neutral: NDArray[np.float64] | None = None
         self._neutral_key: object = None
         self._fmap: Any = None
+        self._meter: Any = None
         self._faps: dict[int, int] = {}
         self._status: TrackStatus | None = None
         self._force_intra = False
@@ -289,7 +290,7 @@ class TrackingSession:
         return {u: fapu.of(Fapu(u)) for u in ("IRISD", "ES", "ENS", "MNS", "MW", "AU")}
 
     def _ensure_neutral(self) -> Any:
-        from service.fap.fapu import fapu_from_neutral, load_feature_map
+        from service.fap.fapu import FapMeter, fapu_from_neutral, load_feature_map
 
         # the neutral face changes only when the calibration does (None: the population's
         # mean neutral face until then)
@@ -304,20 +305,16 @@ class TrackingSession:
             self._neutral_key = key
             self._fmap = load_feature_map()
             self._fapu = fapu_from_neutral(self._neutral, self._fmap)
+            self._meter = FapMeter(self._neutral, self._fapu, feature_map=self._fmap)
         return self._fapu
 
     def _map_faps(self, result: TrackResult) -> dict[int, int] | None:
-        from service.fap.fapu import faps_from_model
-
         if result.vertices.shape[0] == 0:
             return None
         self._ensure_neutral()
         pose = result.pose
-        faps = faps_from_model(
-            self._neutral, result.vertices, pose.rx, pose.ry, pose.rz, self._fapu,
-            feature_map=self._fmap,
-        )
-        return {int(k): v for k, v in faps.items()}
+        values = self._meter.measure(result.vertices, pose.rx, pose.ry, pose.rz)
+        return dict(zip(self._meter.keys, values, strict=True))
 
 
 def _shared_objects(model: Any) -> dict[str, Any]:

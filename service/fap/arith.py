@@ -10,8 +10,9 @@ stuffing filter and, after a segment, the caller rewinds 14 raw bit positions.
 
 from __future__ import annotations
 
+from bisect import bisect_left
+
 import numpy as np
-from numpy.typing import NDArray
 
 __all__ = [
     "TOP",
@@ -61,28 +62,36 @@ class AdaptiveModel:
         if n < 1:
             raise ValueError(f"alphabet size must be at least 1, got {n}")
         self.n = n
-        self.freq: NDArray[np.int64] = np.ones(n, dtype=np.int64)
-        self.neg_cumul: NDArray[np.int64] = -np.arange(n, -1, -1, dtype=np.int64)
+        # plain lists: the alphabets are small (tens of symbols) and every symbol coded
+        # touches them a few times, where numpy's per-call cost is several times the work
+        self.freq: list[int] = [1] * n
+        self.neg_cumul: list[int] = list(range(-n, 1))
 
     def total(self) -> int:
         """``cumul[0]``, the sum of all frequencies."""
-        return -int(self.neg_cumul[0])
+        return -self.neg_cumul[0]
 
     def bounds(self, symbol: int) -> tuple[int, int]:
         """``(cumul[symbol], cumul[symbol + 1])``."""
-        return -int(self.neg_cumul[symbol]), -int(self.neg_cumul[symbol + 1])
+        neg = self.neg_cumul
+        return -neg[symbol], -neg[symbol + 1]
 
     def find(self, cum: int) -> int:
         """Return the symbol ``s`` with ``cumul[s + 1] <= cum < cumul[s]``."""
-        return int(np.searchsorted(self.neg_cumul, -cum, side="left")) - 1
+        return bisect_left(self.neg_cumul, -cum) - 1
 
     def update(self, symbol: int) -> None:
         """Count one occurrence of ``symbol`` (halving all counts first at ``MAX_FREQ``)."""
-        if -int(self.neg_cumul[0]) == MAX_FREQ:
-            self.freq = (self.freq + 1) // 2
-            self.neg_cumul[: self.n] = -np.cumsum(self.freq[::-1])[::-1]
+        neg = self.neg_cumul
+        if neg[0] == -MAX_FREQ:
+            freq = self.freq = [(f + 1) // 2 for f in self.freq]
+            acc = 0
+            for k in range(self.n - 1, -1, -1):
+                acc -= freq[k]
+                neg[k] = acc
         self.freq[symbol] += 1
-        self.neg_cumul[: symbol + 1] -= 1
+        for k in range(symbol + 1):
+            neg[k] -= 1
 
 
 class ArithEncoder:

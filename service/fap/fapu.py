@@ -210,25 +210,75 @@ def faps_from_model(
     dict of Fap to int
         Rounded FAP values in FAPU, in the order of ``faps``.
     """
-    fm = feature_map if feature_map is not None else load_feature_map()
-    n0 = np.asarray(neutral_vertices, dtype=np.float64)
-    n1 = np.asarray(animated_vertices, dtype=np.float64)
-    if n0.shape != n1.shape or n0.ndim != 2 or n0.shape[1] != 3:
-        raise ValueError(f"vertex arrays must both be (N, 3), got {n0.shape} and {n1.shape}")
-    plan = _fap_plan(fm, tuple(int(f) for f in faps))
-    if plan.n_vertices > n0.shape[0]:
-        raise ValueError(f"the feature points need {plan.n_vertices} vertices, got {n0.shape[0]}")
-    # displacement of every feature point along its FAP's axis: one gather, one weighted sum
-    d = n1 - n0
-    disp = (d[plan.vertex_idx, plan.axis_idx] * plan.weights).sum(axis=1)
-    unit = np.array([fapu.of(u) for u in plan.units]) if plan.units else np.zeros(0)
-    values = np.empty(len(plan.faps))
-    values[plan.translational] = plan.signs * disp / unit
-    values[plan.rotational] = np.array([rx, ry, rz])[plan.angle_idx] / fapu.au
-    if not np.all(np.isfinite(values)):
-        bad = plan.faps[int(np.flatnonzero(~np.isfinite(values))[0])]
-        raise ValueError(f"FAP {int(bad)} is not finite; check the vertices")
-    return dict(zip(plan.faps, np.rint(values).astype(np.int64).tolist(), strict=True))
+    meter = FapMeter(neutral_vertices, fapu, feature_map=feature_map, faps=faps)
+    values = meter.measure(animated_vertices, rx, ry, rz)
+    return dict(zip(meter.plan.faps, values, strict=True))
+
+
+class FapMeter:
+    """:func:`faps_from_model` for one neutral face: what does not change per frame, once.
+
+    A tracking session measures the same FAPs on the same neutral face, FAPU and feature
+    map every frame (until its calibration changes); the meter gathers the neutral feature
+    points and the units when it is made, so a frame costs a gather, a weighted sum and a
+    rounding. The values are the same as :func:`faps_from_model`'s, bit for bit.
+
+    Parameters
+    ----------
+    neutral_vertices, fapu, feature_map, faps
+        As for :func:`faps_from_model`.
+    """
+
+    def __init__(
+        self,
+        neutral_vertices: NDArray[np.float64],
+        fapu: FapUnits,
+        *,
+        feature_map: FeatureMap | None = None,
+        faps: Iterable[Fap | int] = MODEL_FAPS,
+    ) -> None:
+        fm = feature_map if feature_map is not None else load_feature_map()
+        n0 = np.asarray(neutral_vertices, dtype=np.float64)
+        if n0.ndim != 2 or n0.shape[1] != 3:
+            raise ValueError(f"vertex arrays must both be (N, 3), got {n0.shape}")
+        plan = _fap_plan(fm, tuple(int(f) for f in faps))
+        if plan.n_vertices > n0.shape[0]:
+            raise ValueError(
+                f"the feature points need {plan.n_vertices} vertices, got {n0.shape[0]}"
+            )
+        self.plan = plan
+        self.keys = tuple(int(f) for f in plan.faps)
+        self._shape = n0.shape
+        self._neutral_points = n0[plan.vertex_idx, plan.axis_idx]
+        self._unit = np.array([fapu.of(u) for u in plan.units]) if plan.units else np.zeros(0)
+        self._au = fapu.au
+
+    def measure(
+        self, animated_vertices: NDArray[np.float64], rx: float, ry: float, rz: float
+    ) -> list[int]:
+        """Rounded FAP values (FAPU) of an animated face, in the order of :attr:`keys`.
+
+        Raises
+        ------
+        ValueError
+            The vertices are not of the neutral face's shape, or a value is not finite.
+        """
+        plan = self.plan
+        n1 = np.asarray(animated_vertices, dtype=np.float64)
+        if n1.shape != self._shape:
+            raise ValueError(
+                f"vertex arrays must both be (N, 3), got {self._shape} and {n1.shape}"
+            )
+        # displacement of every feature point along its FAP's axis: one gather, one weighted sum
+        d = n1[plan.vertex_idx, plan.axis_idx] - self._neutral_points
+        disp = (d * plan.weights).sum(axis=1)
+        values = np.empty(len(plan.faps))
+        values[plan.translational] = plan.signs * disp / self._unit
+        values[plan.rotational] = np.array([rx, ry, rz])[plan.angle_idx] / self._au
+        if not np.all(np.isfinite(values)):
+            bad = plan.faps[int(np.flatnonzero(~np.isfinite(values))[0])]
+            raise ValueError(f"FAP {int(bad)} is not finite; check the vertices")
+        return np.rint(values).astype(np.int64).tolist()
 
 
 @dataclass(frozen=True)

@@ -173,3 +173,32 @@ def test_faps_match_the_per_fap_definition(wfm):
             assert abs(value - want) <= 0.5 + 1e-6, (f, value, want)
     with pytest.raises(ValueError, match="not finite"):
         faps_from_model(n0, n0 * np.nan, 0, 0, 0, fu)
+
+
+def test_fap_meter_measures_each_fap_as_defined(wfm):
+    """The session's FapMeter (gathers once, then one weighted sum a frame) against the
+    definition FAP by FAP: the feature point's displacement along the FAP's axis, signed, in
+    its FAPU; head rotations in AU; for random faces, twice on one meter."""
+    from service.fap.fapu import _ROTATION_FAPS, FapMeter, load_feature_map
+
+    fm = load_feature_map()
+    rng = np.random.default_rng(7)
+    neutral = wfm.vertices + rng.normal(0, 0.01, wfm.vertices.shape)
+    fu = fapu_from_neutral(neutral, fm)
+    meter = FapMeter(neutral, fu, feature_map=fm)
+    assert meter.keys == tuple(int(f) for f in MODEL_FAPS)
+    for _ in range(2):
+        animated = neutral + rng.normal(0, 0.02, neutral.shape)
+        rot = rng.uniform(-0.5, 0.5, 3)
+        got = dict(zip(meter.keys, meter.measure(animated, *rot), strict=True))
+        for f in MODEL_FAPS:
+            info = FAP_INFO[f]
+            if f in _ROTATION_FAPS:
+                want = rot[_ROTATION_FAPS.index(f)] / fu.au
+            else:
+                d = fm.position(animated, info.feature_point) - fm.position(neutral,
+                                                                            info.feature_point)
+                want = info.sign * d[info.axis] / fu.of(info.fapu)
+            assert got[int(f)] == int(np.rint(want)), f
+    with pytest.raises(ValueError):
+        meter.measure(animated[:10], 0, 0, 0)

@@ -146,7 +146,7 @@ def test_long_p_run_triggers_model_rescale():
     chunks.append(enc.end())
     assert sum(r.is_intra for r in recs) == 1
     model = enc._state.models[2]
-    assert model is not None and model.freq.sum() < n  # the counts were halved
+    assert model is not None and sum(model.freq) < n  # the counts were halved
     assert decode(b"".join(chunks)) == recs
 
 
