@@ -154,8 +154,8 @@ class ArithEncoder:
 
     def encode_adaptive(self, model: AdaptiveModel, symbol: int) -> None:
         """Code ``symbol`` with ``model`` and update the model."""
-        c_high, c_low = model.bounds(symbol)
-        self.encode(c_high, c_low, model.total())
+        neg = model.neg_cumul
+        self.encode(-neg[symbol], -neg[symbol + 1], -neg[0])
         model.update(symbol)
 
     def flush(self) -> list[int]:

@@ -1232,11 +1232,15 @@ class FbaEncoder:
             ve_syms.append(dq)
         syms: list[tuple[int, int]] = []
         fits = True
+        prev, p_min, p_max, max_dq = st.prev, st.p_min, st.p_max, self._max_dq
         for i in range(2, N_FAPS):
             if st.mask[i]:
-                dq = _quant(targets[i] - st.prev[i], _QP[i] * q)
-                self._max_dq[i] = max(self._max_dq[i], abs(dq))
-                fits = fits and st.p_min[i] <= dq <= st.p_max[i]
+                dq = _quant(targets[i] - prev[i], _QP[i] * q)
+                a = dq if dq >= 0 else -dq
+                if a > max_dq[i]:
+                    max_dq[i] = a
+                if not p_min[i] <= dq <= p_max[i]:
+                    fits = False
                 syms.append((i, dq))
         self._n_p_seen += 1
         if not fits:
@@ -1258,11 +1262,13 @@ class FbaEncoder:
             fb.write(defbits[1], 1)
             fb.write(defbits[2], 1)
         enc = ArithEncoder()
+        models = st.models
         for i, dq in syms:
-            model = st.models[i]
+            model = models[i]
             assert model is not None
-            enc.encode_adaptive(model, dq - st.p_min[i])
-            st.prev[i] += _dequant(dq, _QP[i] * q)
+            enc.encode_adaptive(model, dq - p_min[i])
+            qstep = _QP[i] * q
+            prev[i] += dq * qstep if qstep != 0 else dq
         fb.segment(enc)
         start = 0 if self.options.plane_start_codes == "all" else self._writer.n_acc
         if not _lookahead_safe(fb.bits, fb.seg_ends, start):
