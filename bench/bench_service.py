@@ -366,11 +366,12 @@ async def load(
 
 async def load_with_joins(
     url: str, jpegs: list[bytes], n: int, seconds: float, join_every: float = 0.0,
-    burst: int = 0, burst_at: float = 2.0,
+    burst: int = 0, burst_at: float = 2.0, stay: float = 0.0,
 ) -> dict:
     """N sessions streaming for ``seconds`` (spread clocks) while others join: one every
-    ``join_every`` s (streaming to the end), or ``burst`` at once at ``burst_at`` s (for
-    3 s). The joiners' results go in ``out["joiners"]``, the N sessions' in ``out``."""
+    ``join_every`` s (streaming to the end, or for ``stay`` s and leaving: churn at a
+    constant load), or ``burst`` at once at ``burst_at`` s (for 3 s). The joiners' results
+    go in ``out["joiners"]``, the N sessions' in ``out``."""
     out: dict = {}
     joiners: dict = {}
     t0 = time.perf_counter()
@@ -379,7 +380,8 @@ async def load_with_joins(
     if join_every:
         k = 1
         while k * join_every < seconds - 1.0:
-            tasks.append(_session(url, jpegs, seconds - k * join_every, joiners, 0.0,
+            left = seconds - k * join_every
+            tasks.append(_session(url, jpegs, min(left, stay) if stay else left, joiners, 0.0,
                                   delay=k * join_every, role="joiner"))  # fmt: skip
             k += 1
     for _ in range(burst):
@@ -409,14 +411,15 @@ def fairness(args: argparse.Namespace, jpegs: list[bytes]) -> None:
             st0, _ = steal_fraction_since(None)
             load0 = os.getloadavg()[0]
             r = asyncio.run(load_with_joins(url, jpegs, n, args.seconds, args.join_every,
-                                            args.burst))  # fmt: skip
+                                            args.burst, stay=args.join_stay))  # fmt: skip
             _, steal = steal_fraction_since(st0)
             j = r["joiners"]
             base = np.array(r["steady_rtt"] or [0.0])
             every = np.concatenate([base, np.array(j.get("steady_rtt") or [0.0])])
             gaps = largest_gaps(r["reply_times"]["base"], r["t0"] + 1.5, r["t0"] + 6.0)
             n_j = len(j.get("reply_times", {}).get("joiner", []))
-            how = "at once, 2 s in" if args.burst else f"every {args.join_every:g} s"
+            how = "at once, 2 s in" if args.burst else f"every {args.join_every:g} s" + (
+                f", {args.join_stay:g} s each" if args.join_stay else "")
             print(
                 f"| {n} | {n_j} | {how} | {np.percentile(base, 50):.1f} "
                 f"| {np.percentile(base, 95):.1f} | {np.percentile(base, 99):.1f} "
@@ -449,6 +452,9 @@ def main() -> int:
     )
     ap.add_argument("--join-every", type=float, default=0.0, metavar="S",
                     help="fairness run: a new session joins every S seconds")
+    ap.add_argument("--join-stay", type=float, default=0.0, metavar="S",
+                    help="with --join-every: each joiner streams S seconds, then leaves "
+                         "(default: to the end of the run)")
     ap.add_argument("--burst", type=int, default=0, metavar="K",
                     help="fairness run: K sessions join at once, 2 s into the run")
     ap.add_argument("--detect-processes", type=int, choices=[0, 1], default=None,
