@@ -229,7 +229,12 @@ class TrackingSession:
 
     # -- frames ---------------------------------------------------------------------------
 
-    def track(self, image: NDArray[np.uint8], timestamp_ms: int) -> SessionFrame:
+    def decode_scale(self) -> int:
+        """The JPEG DCT scale the next frame may be decoded at (``Tracker.decode_scale``)."""
+        return self._tracker.decode_scale()
+
+    def track(self, image: NDArray[np.uint8], timestamp_ms: int, *, image_scale: int = 1,
+              full_shape: tuple[int, int] | None = None) -> SessionFrame:
         """Track one frame, map it to FAPs and code its FBA chunk.
 
         Parameters
@@ -238,6 +243,9 @@ class TrackingSession:
             BGR or grey frame.
         timestamp_ms : int
             Capture time; must not go backwards.
+        image_scale, full_shape
+            A grey frame decoded at half size (see :meth:`decode_scale` and
+            ``Tracker.track``).
 
         Returns
         -------
@@ -250,7 +258,8 @@ class TrackingSession:
             unchanged and the next frame can follow.
         """
         t0 = time.perf_counter()
-        result = self._tracker.track(image, int(timestamp_ms))
+        result = self._tracker.track(image, int(timestamp_ms), image_scale=image_scale,
+                                     full_shape=full_shape)
         if result.status is not TrackStatus.TRACKING and self._status is TrackStatus.TRACKING:
             self.n_reinits += 1
         self._status = result.status

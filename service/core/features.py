@@ -201,6 +201,29 @@ def face_frame(
     return _warp_region(roi, spec, rz, k, f, (tx, ty), (x0, y0))
 
 
+def face_frame_scaled(
+    image: NDArray[np.uint8], spec: FrameSpec, pose: NDArray[np.float64], image_scale: int
+) -> tuple[NDArray[np.float32], NDArray[np.float64]]:
+    """:func:`face_frame` from a frame decoded at ``1 / image_scale`` by JPEG DCT scaling.
+
+    ``pose`` is in the full frame's pixels. A DCT-scaled pixel ``j`` is the mean of the full
+    pixels ``s j .. s j + s - 1`` (centred on ``s j + (s - 1) / 2``), so the pose is mapped
+    into the reduced image, cut there (one ``pyrDown`` level fewer per halving), and the
+    returned affine maps full-frame pixels to the face frame as :func:`face_frame`'s does.
+    """
+    if image_scale == 1:
+        return face_frame(image, spec, pose)
+    s = float(image_scale)
+    c = (s - 1.0) / 2.0
+    rx, ry, rz, tx, ty, scale = pose
+    red = np.array([rx, ry, rz, (tx - c) / s, (ty - c) / s, scale / s])
+    frame, a_red = face_frame(image, spec, red)
+    a_full = np.empty((2, 3))
+    a_full[:, :2] = a_red[:, :2] / s
+    a_full[:, 2] = a_red[:, 2] - a_red[:, :2].sum(axis=1) * (c / s)
+    return frame, a_full
+
+
 def face_frame_reference(
     image: NDArray[np.uint8], spec: FrameSpec, pose: NDArray[np.float64]
 ) -> tuple[NDArray[np.float32], NDArray[np.float64]]:

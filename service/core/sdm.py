@@ -26,6 +26,7 @@ from .face import AU, N_POSE, SU, FaceGeometry
 from .features import (
     FrameSpec,
     face_frame,
+    face_frame_scaled,
     interpolate_point,
     normalise_rows,
     orientation_maps,
@@ -352,6 +353,7 @@ def run_cascade(
     reframe: bool = False,
     fixed_su: bool = False,
     return_frame: bool = False,
+    image_scale: int = 1,
 ):
     """Apply the cascade from ``theta0``.
 
@@ -370,9 +372,10 @@ def run_cascade(
         Only with ``return_frame``: the face frame the last stage read.
     """
     if reframe:
+        assert image_scale == 1, "the reference path reads full-resolution frames"
         return run_cascade_reference(grey, lgeom, spec, stages, theta0, reframe=True,
                                      fixed_su=fixed_su, return_frame=return_frame)
-    f, aff = face_frame(grey, spec, theta0[:N_POSE])
+    f, aff = face_frame_scaled(grey, spec, theta0[:N_POSE], image_scale)
     maps = orientation_maps(f, spec)
     st = _stacked(stages)
     th, phi = _cascade(maps, aff, np.ascontiguousarray(theta0, dtype=np.float64),

@@ -306,7 +306,22 @@ class Tracker:
         return self._result(TrackStatus.TRACKING, 0, cand.theta, cand.error,
                             self.options.refine_passes + 1, ms, cand.landmarks)
 
-    def track(self, image: NDArray[np.uint8], timestamp_ms: int) -> TrackResult:
+    def decode_scale(self) -> int:
+        """The JPEG DCT scale (1 or 2) the next frame may be decoded at without losing detail.
+
+        2 while the face is followed cleanly (no bad fit pending, so no detection is due) and
+        large enough that :func:`~service.core.features.face_frame` would halve the region
+        at least once with a 10 % margin for the face growing: the half-size decode then
+        stands in for that first ``pyrDown`` level (and costs less than the full decode).
+        """
+        th = self._theta
+        if th is None or self._bad or self.options.mode == "paper":
+            return 1
+        k = self.model.spec.ref_scale / float(th[5])
+        return 2 if k * 1.1 < 0.75 else 1
+
+    def track(self, image: NDArray[np.uint8], timestamp_ms: int, *, image_scale: int = 1,
+              full_shape: tuple[int, int] | None = None) -> TrackResult:
         """Track one video frame.
 
         Parameters
@@ -315,6 +330,12 @@ class Tracker:
             BGR or grey frame.
         timestamp_ms : int
             Must be greater than the previous frame's.
+        image_scale : int
+            ``image`` is the frame decoded at ``1 / image_scale`` by JPEG DCT scaling (see
+            :meth:`decode_scale`); results stay in the full frame's pixels.
+        full_shape : (int, int), optional
+            The full frame's (height, width), with ``image_scale`` > 1 (default: the reduced
+            shape times the scale).
 
         Raises
         ------
@@ -322,6 +343,15 @@ class Tracker:
             For a bad image or a timestamp that does not increase.
         """
         image = _check_image(image)
+        sc = int(image_scale)
+        if sc != 1 and (sc != 2 or image.ndim != 2 or self.options.mode == "paper"):
+            raise ValueError("image_scale must be 1, or 2 for a grey frame (cascade mode)")
+        shape = image.shape[:2] if sc == 1 else (
+            tuple(full_shape) if full_shape is not None else (image.shape[0] * sc,
+                                                              image.shape[1] * sc))
+        if sc != 1 and self._theta is None:  # a detection reads the full frame
+            image, sc = cv2.resize(image, (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR), 1
+        reduced = image
         ts = int(timestamp_ms)
         if self._last_ts is not None and ts <= self._last_ts:
             raise ValueError(
@@ -343,8 +373,8 @@ class Tracker:
                 self._status = status
                 return TrackResult(status, ts, ms=(time.perf_counter() - t0) * 1e3)
         else:
-            th, err, n_iters, lms = self._fit(image, self._start(self._theta))
-            ok = err <= thr and self._plausible(th, image.shape)
+            th, err, n_iters, lms = self._fit(reduced, self._start(self._theta), scale=sc)
+            ok = err <= thr and self._plausible(th, shape)
             if ok:
                 self._bad = 0
                 self._recovering = 0
@@ -355,6 +385,9 @@ class Tracker:
                 status = TrackStatus.TRACKING if self._bad < self.options.max_bad_frames \
                     else TrackStatus.RECOVERING
                 if status is TrackStatus.RECOVERING:
+                    if sc != 1:  # the detection reads the full frame
+                        image = cv2.resize(reduced, (shape[1], shape[0]),
+                                           interpolation=cv2.INTER_LINEAR)  # fmt: skip
                     best = self._best_detection(image, ts,
                                                 current=Candidate(th, err, "track", lms))
                     if best is not None and best.error <= thr:
@@ -370,7 +403,7 @@ class Tracker:
                             self._status = TrackStatus.LOST
                             return TrackResult(TrackStatus.LOST, ts,
                                                ms=(time.perf_counter() - t0) * 1e3)
-                if status is not TrackStatus.TRACKING and self._plausible(th, image.shape):
+                if status is not TrackStatus.TRACKING and self._plausible(th, shape):
                     self._theta = th  # keep following while it is still plausible
                     self._last_err = err
                     self._lms = lms
@@ -394,7 +427,7 @@ class Tracker:
         th[AU] = 0.0
         return th
 
-    def _fit(self, image: NDArray[np.uint8], theta0: NDArray[np.float64]
+    def _fit(self, image: NDArray[np.uint8], theta0: NDArray[np.float64], scale: int = 1
              ) -> tuple[NDArray[np.float64], float, int, NDArray[np.float64] | None]:
         """Parameters, predicted error, iterations and (refined) iBUG-68 read-out or None."""
         m = self.model
@@ -408,7 +441,7 @@ class Tracker:
             return res.theta, res.error, res.n_iters, None
         fixed = self._su is not None
         th, phi, frame = run_cascade(image, m.lgeom, m.spec, m.stages, theta0, fixed_su=fixed,
-                                     return_frame=True)
+                                     return_frame=True, image_scale=scale)
         th[AU] = np.clip(th[AU], m.au_lo, m.au_hi)
         lim = 3.0 * m.su_sd
         th[SU] = np.clip(th[SU], m.su_mean - lim, m.su_mean + lim)

@@ -472,6 +472,7 @@ class _Connection:
             hello.frame.height,
             self.settings.max_pixels,
             self.settings.max_jpeg_scans,
+            self.settings.reduced_decode,
         )
         options = session_options(hello.fps, hello.fba, hello.calibration)
         o = hello.outputs

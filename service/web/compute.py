@@ -48,7 +48,7 @@ import numpy as np
 from service.core.types import AU_NAMES
 from service.session import SessionFrame, SessionOptions, TrackingSession
 
-from .frames import FrameError, FrameSpec, decode_payload, still_size
+from .frames import FrameError, FrameSpec, check_payload, decode_payload, still_size
 from .protocol import ErrorCode, FrameEncoding, FrameFlag
 
 __all__ = [
@@ -113,12 +113,20 @@ def track_frame(
     t0 = time.perf_counter()
     if frame.flags & FrameFlag.RESET:
         session.reset()
-    image = decode_payload(spec, frame.payload, colour=session.wants_colour)
+    colour = session.wants_colour
+    scale = session.decode_scale() if spec.reduced_decode and not colour else 1
+    if scale != 1 and spec.encoding is not FrameEncoding.JPEG:
+        scale = 1
+    full_shape = None
+    if scale != 1:
+        w, h = check_payload(spec, frame.payload)  # a header walk: microseconds
+        full_shape = (h, w)
+    image = decode_payload(spec, frame.payload, colour=colour, scale=scale)
     if frame.flags & FrameFlag.INTRA:
         session.force_intra()
     n_reinits = session.n_reinits
     try:
-        out = session.track(image, frame.timestamp_ms)
+        out = session.track(image, frame.timestamp_ms, image_scale=scale, full_shape=full_shape)
     except ValueError as exc:
         code = ErrorCode.TIMESTAMP_BACKWARDS if "timestamp" in str(exc) else ErrorCode.BAD_FRAME
         raise FrameError(code, f"tracker refused the frame: {exc}") from None

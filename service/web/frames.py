@@ -94,6 +94,9 @@ class FrameSpec:
         Largest ``width * height`` accepted.
     max_scans : int
         Most scans of a progressive JPEG (:data:`MAX_JPEG_SCANS`).
+    reduced_decode : bool
+        JPEG frames may be decoded at half size while the tracker allows it
+        (``FACETRACK_REDUCED_DECODE``; :func:`decode_payload`'s ``scale``).
     """
 
     encoding: FrameEncoding
@@ -101,6 +104,7 @@ class FrameSpec:
     height: int | None
     max_pixels: int
     max_scans: int = MAX_JPEG_SCANS
+    reduced_decode: bool = False
 
 
 @dataclass(frozen=True)
@@ -392,7 +396,7 @@ def check_payload(spec: FrameSpec, data: bytes | memoryview) -> tuple[int, int]:
 
 
 def decode_payload(
-    spec: FrameSpec, data: bytes | memoryview, *, colour: bool = True
+    spec: FrameSpec, data: bytes | memoryview, *, colour: bool = True, scale: int = 1
 ) -> NDArray[np.uint8]:
     """Check and decode one payload to an image for the tracker.
 
@@ -405,6 +409,10 @@ def decode_payload(
         cheapest to hand the tracker while it follows a face: JPEG and PNG are decoded
         straight to grey (libjpeg skips the colour conversion: about half the decode time),
         ``GREY`` frames stay grey, ``BGR`` frames stay BGR.
+    scale : {1, 2}
+        2: a grey JPEG is decoded at half size by libjpeg's DCT scaling (its pixel ``j`` is
+        the mean of full pixels ``2j, 2j + 1``); other frames ignore it. The full size is
+        the header's, which is checked as always.
 
     Returns
     -------
@@ -430,6 +438,11 @@ def decode_payload(
         raise FrameError(ErrorCode.UNDECODABLE, "truncated JPEG image (no EOI marker at the end)")
     if spec.encoding is FrameEncoding.PNG:
         _check_png_data(data, _png_header(data))
+    if scale == 2 and spec.encoding is FrameEncoding.JPEG and not colour:
+        image = cv2.imdecode(buf, cv2.IMREAD_REDUCED_GRAYSCALE_2)
+        if image is None or image.shape[:2] != ((height + 1) // 2, (width + 1) // 2):
+            raise FrameError(ErrorCode.UNDECODABLE, f"{spec.encoding} image could not be decoded")
+        return np.asarray(image, dtype=np.uint8)
     image = cv2.imdecode(buf, cv2.IMREAD_COLOR if colour else cv2.IMREAD_GRAYSCALE)
     if image is None or image.shape[:2] != (height, width):
         raise FrameError(ErrorCode.UNDECODABLE, f"{spec.encoding} image could not be decoded")

@@ -91,6 +91,10 @@ class WebSettings:
     max_jpeg_scans : int
         Most scans of a progressive JPEG frame (each costs a pass over the whole image);
         more is refused with ``too_complex``.
+    reduced_decode : bool
+        While a session follows a large face in grey, decode its JPEG frames at half size
+        (libjpeg's DCT scaling), standing in for the tracker's first pyramid level (default
+        on: 15-17 % less decode + track per frame, the same accuracy; BENCHMARKS.md).
     protect_docs_metrics : bool
         ``/metrics``, ``/docs``, ``/redoc`` and ``/openapi.json`` need an API key too (when
         ``api_keys`` is set): ``X-API-Key``, ``Authorization: Bearer`` or HTTP Basic with the
@@ -140,6 +144,7 @@ class WebSettings:
     header_timeout_s: float = 10.0
     body_timeout_s: float = 30.0
     max_jpeg_scans: int = 16
+    reduced_decode: bool = True
     protect_docs_metrics: bool = False
     ws_send_buffer_bytes: int = 256 * 1024
     max_watchers: int = 256

@@ -399,3 +399,42 @@ def test_process_host_balances_sessions_and_survives_a_dead_compute_process(app_
             assert recv_reply(d)[0]["type"] == "frame"
             assert all(ch.alive for ch in host.children)
             assert host.children[0] is not victim
+
+
+def test_reduced_decode_setting_tracks_the_same_face(app_factory, clip_frames):
+    """FACETRACK_REDUCED_DECODE (default on) against off, on frames with a large face: the
+    same states and the same pose to a pixel; and frames were really decoded at half size."""
+    import cv2
+
+    from service.web import compute
+
+    big = [cv2.imencode(".jpg", cv2.resize(f, (800, 600)))[1].tobytes() for f in clip_frames[:25]]
+    scales = []
+    real = compute.decode_payload
+
+    def spy(spec, data, *, colour=True, scale=1):
+        scales.append(scale)
+        return real(spec, data, colour=colour, scale=scale)
+
+    def run(**kw):
+        with TestClient(app_factory(**kw)) as c, c.websocket_connect(URL) as ws:
+            ws.send_text(hello())
+            ws.receive_json()
+            ws.receive_bytes()
+            for i, jpg in enumerate(big):
+                ws.send_bytes(frame(i, i * 40, jpg))
+            return [recv_reply(ws)[0] for _ in big]
+
+    compute.decode_payload = spy
+    try:
+        on = run(reduced_decode=True)
+        n_half = scales.count(2)
+        off = run(reduced_decode=False)
+    finally:
+        compute.decode_payload = real
+    assert n_half >= 20 and scales[len(big):].count(2) == 0
+    assert [r["status"] for r in on] == [r["status"] for r in off]
+    for a, b in zip(on, off, strict=True):
+        pa, pb = a["pose"], b["pose"]
+        assert abs(pa["tx"] - pb["tx"]) < 1.5 and abs(pa["ty"] - pb["ty"]) < 1.5, (pa, pb)
+        assert abs(pa["scale"] / pb["scale"] - 1) < 0.02
