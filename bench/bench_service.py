@@ -57,6 +57,12 @@ def load_jpegs(n: int, size=(640, 480)) -> list[bytes]:
     return out
 
 
+def _reduced_decode() -> bool:
+    """The server's FACETRACK_REDUCED_DECODE (default on), so bare and served decode alike."""
+    raw = os.environ.get("FACETRACK_REDUCED_DECODE", "1").strip().lower()
+    return raw in ("1", "true", "yes", "on")
+
+
 def bare_fps(jpegs: list[bytes]) -> float:
     """Frames per second of the service's own per-frame function, in this process alone."""
     from service.core.model import ensure_model
@@ -66,7 +72,7 @@ def bare_fps(jpegs: list[bytes]) -> float:
     from service.web.protocol import FrameEncoding
 
     model = ensure_model()
-    spec = FrameSpec(FrameEncoding.JPEG, None, None, 1 << 24)
+    spec = FrameSpec(FrameEncoding.JPEG, None, None, 1 << 24, reduced_decode=_reduced_decode())
     s = TrackingSession(model, SessionOptions(fps=25))
     s.header()
 
@@ -117,7 +123,7 @@ def loop_lateness(jpegs: list[bytes]) -> np.ndarray:
     from service.web.protocol import FrameEncoding
 
     model = ensure_model()
-    spec = FrameSpec(FrameEncoding.JPEG, None, None, 1 << 24)
+    spec = FrameSpec(FrameEncoding.JPEG, None, None, 1 << 24, reduced_decode=_reduced_decode())
     stop = threading.Event()
 
     def work() -> None:
