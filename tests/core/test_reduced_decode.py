@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from service.core.tracker import Tracker
+from service.core.video import read_frames
 from service.settings import data_dir
 from service.web.frames import FrameSpec, decode_payload
 from service.web.protocol import FrameEncoding
@@ -19,15 +20,9 @@ def clip_jpegs() -> list[bytes]:
     path = data_dir() / CLIP
     if not path.is_file():
         pytest.skip(f"clip missing: {path}")
-    cap = cv2.VideoCapture(str(path))
-    out = []
-    while len(out) < 80:
-        ok, img = cap.read()
-        if not ok:
-            break
-        img = cv2.resize(img, (640, 480))
-        out.append(cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])[1].tobytes())
-    return out
+    q = [cv2.IMWRITE_JPEG_QUALITY, 85]
+    return [cv2.imencode(".jpg", cv2.resize(img, (640, 480)), q)[1].tobytes()
+            for img in read_frames(path, 80)]  # fmt: skip
 
 
 def test_half_size_decode_tracks_like_the_full_decode(model, clip_jpegs):
