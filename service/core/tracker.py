@@ -349,9 +349,13 @@ class Tracker:
         shape = image.shape[:2] if sc == 1 else (
             tuple(full_shape) if full_shape is not None else (image.shape[0] * sc,
                                                               image.shape[1] * sc))
-        if sc != 1 and self._theta is None:  # a detection reads the full frame
-            image, sc = cv2.resize(image, (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR), 1
-        reduced = image
+
+        def full_frame() -> NDArray[np.uint8]:
+            """What a detection reads: the frame at full size (a half-size one upscaled)."""
+            if sc == 1:
+                return image
+            return cv2.resize(image, (shape[1], shape[0]), interpolation=cv2.INTER_LINEAR)
+
         ts = int(timestamp_ms)
         if self._last_ts is not None and ts <= self._last_ts:
             raise ValueError(
@@ -362,7 +366,7 @@ class Tracker:
         thr = self.error_threshold
         n_iters = 0
         if self._theta is None:
-            cand = self._best_detection(image, ts)
+            cand = self._best_detection(full_frame(), ts)
             n_iters = self.options.refine_passes + 1
             if cand is not None and cand.error <= thr:
                 self._accept(cand.theta, cand.error, cand.landmarks)
@@ -373,7 +377,7 @@ class Tracker:
                 self._status = status
                 return TrackResult(status, ts, ms=(time.perf_counter() - t0) * 1e3)
         else:
-            th, err, n_iters, lms = self._fit(reduced, self._start(self._theta), scale=sc)
+            th, err, n_iters, lms = self._fit(image, self._start(self._theta), scale=sc)
             ok = err <= thr and self._plausible(th, shape)
             if ok:
                 self._bad = 0
@@ -385,10 +389,7 @@ class Tracker:
                 status = TrackStatus.TRACKING if self._bad < self.options.max_bad_frames \
                     else TrackStatus.RECOVERING
                 if status is TrackStatus.RECOVERING:
-                    if sc != 1:  # the detection reads the full frame
-                        image = cv2.resize(reduced, (shape[1], shape[0]),
-                                           interpolation=cv2.INTER_LINEAR)  # fmt: skip
-                    best = self._best_detection(image, ts,
+                    best = self._best_detection(full_frame(), ts,
                                                 current=Candidate(th, err, "track", lms))
                     if best is not None and best.error <= thr:
                         self._bad = 0

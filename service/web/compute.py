@@ -48,7 +48,7 @@ import numpy as np
 from service.core.types import AU_NAMES
 from service.session import SessionFrame, SessionOptions, TrackingSession
 
-from .frames import FrameError, FrameSpec, check_payload, decode_payload, still_size
+from .frames import FrameError, FrameSpec, decode_frame, decode_payload, still_size
 from .protocol import ErrorCode, FrameEncoding, FrameFlag
 
 __all__ = [
@@ -114,14 +114,9 @@ def track_frame(
     if frame.flags & FrameFlag.RESET:
         session.reset()
     colour = session.wants_colour
-    scale = session.decode_scale() if spec.reduced_decode and not colour else 1
-    if scale != 1 and spec.encoding is not FrameEncoding.JPEG:
-        scale = 1
-    full_shape = None
-    if scale != 1:
-        w, h = check_payload(spec, frame.payload)  # a header walk: microseconds
-        full_shape = (h, w)
-    image = decode_payload(spec, frame.payload, colour=colour, scale=scale)
+    half_ok = spec.reduced_decode and not colour and spec.encoding is FrameEncoding.JPEG
+    scale = session.decode_scale() if half_ok else 1
+    image, full_shape = decode_frame(spec, frame.payload, colour=colour, scale=scale)
     if frame.flags & FrameFlag.INTRA:
         session.force_intra()
     n_reinits = session.n_reinits

@@ -41,9 +41,11 @@ __all__ = [
     "image_size",
     "check_payload",
     "decode_payload",
+    "decode_frame",
     "jpeg_scans",
     "png_inflated_bytes",
     "sniff_upload",
+    "still_size",
 ]
 
 #: Default most scans of a progressive JPEG (libjpeg's own progressions use 10 for colour,
@@ -398,7 +400,14 @@ def check_payload(spec: FrameSpec, data: bytes | memoryview) -> tuple[int, int]:
 def decode_payload(
     spec: FrameSpec, data: bytes | memoryview, *, colour: bool = True, scale: int = 1
 ) -> NDArray[np.uint8]:
-    """Check and decode one payload to an image for the tracker.
+    """Check and decode one payload to an image for the tracker (see :func:`decode_frame`)."""
+    return decode_frame(spec, data, colour=colour, scale=scale)[0]
+
+
+def decode_frame(
+    spec: FrameSpec, data: bytes | memoryview, *, colour: bool = True, scale: int = 1
+) -> tuple[NDArray[np.uint8], tuple[int, int]]:
+    """Check and decode one payload to an image for the tracker; also the frame's full size.
 
     Parameters
     ----------
@@ -417,6 +426,9 @@ def decode_payload(
     Returns
     -------
     image : ndarray of shape (H, W, 3) or (H, W), uint8
+        Half that size with ``scale`` 2 where it applies.
+    size : (int, int)
+        The frame's full (height, width), from its header (or the spec for raw frames).
 
     Raises
     ------
@@ -428,9 +440,10 @@ def decode_payload(
     buf = np.frombuffer(data, dtype=np.uint8)
     if spec.encoding is FrameEncoding.GREY:
         grey = buf.reshape(height, width)
-        return np.asarray(cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)) if colour else grey
+        return (np.asarray(cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)) if colour else grey), (
+            height, width)
     if spec.encoding is FrameEncoding.BGR:
-        return buf.reshape(height, width, 3)
+        return buf.reshape(height, width, 3), (height, width)
     if spec.encoding is FrameEncoding.JPEG and not bytes(data[-16:]).rstrip(b"\x00").endswith(
         b"\xff\xd9"
     ):
@@ -442,11 +455,11 @@ def decode_payload(
         image = cv2.imdecode(buf, cv2.IMREAD_REDUCED_GRAYSCALE_2)
         if image is None or image.shape[:2] != ((height + 1) // 2, (width + 1) // 2):
             raise FrameError(ErrorCode.UNDECODABLE, f"{spec.encoding} image could not be decoded")
-        return np.asarray(image, dtype=np.uint8)
+        return np.asarray(image, dtype=np.uint8), (height, width)
     image = cv2.imdecode(buf, cv2.IMREAD_COLOR if colour else cv2.IMREAD_GRAYSCALE)
     if image is None or image.shape[:2] != (height, width):
         raise FrameError(ErrorCode.UNDECODABLE, f"{spec.encoding} image could not be decoded")
-    return np.asarray(image, dtype=np.uint8)
+    return np.asarray(image, dtype=np.uint8), (height, width)
 
 
 # -- uploads ---------------------------------------------------------------------------------

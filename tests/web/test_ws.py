@@ -410,7 +410,7 @@ def test_reduced_decode_setting_tracks_the_same_face(app_factory, clip_frames):
 
     big = [cv2.imencode(".jpg", cv2.resize(f, (800, 600)))[1].tobytes() for f in clip_frames[:25]]
     scales = []
-    real = compute.decode_payload
+    real = compute.decode_frame
 
     def spy(spec, data, *, colour=True, scale=1):
         scales.append(scale)
@@ -425,13 +425,13 @@ def test_reduced_decode_setting_tracks_the_same_face(app_factory, clip_frames):
                 ws.send_bytes(frame(i, i * 40, jpg))
             return [recv_reply(ws)[0] for _ in big]
 
-    compute.decode_payload = spy
+    compute.decode_frame = spy
     try:
         on = run(reduced_decode=True)
         n_half = scales.count(2)
         off = run(reduced_decode=False)
     finally:
-        compute.decode_payload = real
+        compute.decode_frame = real
     assert n_half >= 20 and scales[len(big):].count(2) == 0
     assert [r["status"] for r in on] == [r["status"] for r in off]
     for a, b in zip(on, off, strict=True):
