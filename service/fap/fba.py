@@ -1267,8 +1267,7 @@ class FbaEncoder:
             model = models[i]
             assert model is not None
             enc.encode_adaptive(model, dq - p_min[i])
-            qstep = _QP[i] * q
-            prev[i] += dq * qstep if qstep != 0 else dq
+            prev[i] += _dequant(dq, _QP[i] * q)
         fb.segment(enc)
         start = 0 if self.options.plane_start_codes == "all" else self._writer.n_acc
         if not _lookahead_safe(fb.bits, fb.seg_ends, start):
