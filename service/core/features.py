@@ -155,13 +155,7 @@ def face_frame(
     """
     _, _, rz, tx, ty, scale = pose
     k = spec.ref_scale / scale
-    h, w = image.shape[:2]
-    half = 0.75 * spec.size / k + 2.0
-    x0, x1 = int(max(0, tx - half)), int(min(w, tx + half + 1))
-    y0, y1 = int(max(0, ty - half)), int(min(h, ty + half + 1))
-    if x1 - x0 < 2 or y1 - y0 < 2:  # the face is off the image: use a border strip
-        x0, x1 = max(0, min(x0, w - 2)), max(2, min(x1, w))
-        y0, y1 = max(0, min(y0, h - 2)), max(2, min(y1, h))
+    x0, y0, x1, y1 = _square(image.shape[:2], spec, tx, ty, k)
     # pyramid levels as the whole square would get them
     n, rh, rw = 0, y1 - y0, x1 - x0
     while k * 2**n < 0.75 and min(rh, rw) >= 8:
@@ -234,13 +228,7 @@ def face_frame_reference(
     """
     _, _, rz, tx, ty, scale = pose
     k = spec.ref_scale / scale
-    h, w = image.shape[:2]
-    half = 0.75 * spec.size / k + 2.0
-    x0, x1 = int(max(0, tx - half)), int(min(w, tx + half + 1))
-    y0, y1 = int(max(0, ty - half)), int(min(h, ty + half + 1))
-    if x1 - x0 < 2 or y1 - y0 < 2:  # the face is off the image: use a border strip
-        x0, x1 = max(0, min(x0, w - 2)), max(2, min(x1, w))
-        y0, y1 = max(0, min(y0, h - 2)), max(2, min(y1, h))
+    x0, y0, x1, y1 = _square(image.shape[:2], spec, tx, ty, k)
     roi = image[y0:y1, x0:x1]
     if roi.ndim == 3:
         roi = cv2.cvtColor(roi, cv2.COLOR_BGR2GRAY)
@@ -251,6 +239,22 @@ def face_frame_reference(
         roi = cv2.pyrDown(roi)
         n += 1
     return _warp_region(roi, spec, rz, k, 0.5**n, (tx, ty), (x0, y0))
+
+
+def _square(shape: tuple[int, ...], spec: FrameSpec, tx: float, ty: float, k: float
+            ) -> tuple[int, int, int, int]:
+    """The square region ``x0, y0, x1, y1`` around the face, clipped to an image of ``shape``.
+
+    Half-width ``0.75 size / k + 2``; a border strip when the face is off the image.
+    """
+    h, w = shape[:2]
+    half = 0.75 * spec.size / k + 2.0
+    x0, x1 = int(max(0, tx - half)), int(min(w, tx + half + 1))
+    y0, y1 = int(max(0, ty - half)), int(min(h, ty + half + 1))
+    if x1 - x0 < 2 or y1 - y0 < 2:  # the face is off the image: use a border strip
+        x0, x1 = max(0, min(x0, w - 2)), max(2, min(x1, w))
+        y0, y1 = max(0, min(y0, h - 2)), max(2, min(y1, h))
+    return x0, y0, x1, y1
 
 
 def _warp_region(
