@@ -44,7 +44,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from bench_peers import INNER49, Peer, ltrb  # noqa: E402
+from bench_peers import INNER49, Peer, log, ltrb  # noqa: E402
 
 from service import settings  # noqa: E402
 from service.core.annotations import iter_heldout  # noqa: E402
@@ -55,10 +55,6 @@ from service.core.tracker import Tracker, TrackerOptions  # noqa: E402
 FAIL = 0.1
 REGIONS = {"jaw": range(0, 17), "brows": range(17, 27), "nose": range(27, 36),
            "eyes": range(36, 48), "mouth_outer": range(48, 60), "mouth_inner": range(60, 68)}
-
-
-def log(msg: str) -> None:
-    print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
 def aligned_residual(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
