@@ -451,7 +451,7 @@ def main() -> int:
         "--compute",
         nargs="+",
         default=["process"],
-        choices=["process", "thread"],
+        choices=["process", "thread", "inline"],
         help="session hosts to compare (FACETRACK_COMPUTE), one server each",
     )
     ap.add_argument("--join-every", type=float, default=0.0, metavar="S",

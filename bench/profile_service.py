@@ -110,13 +110,16 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--rate", type=int, default=250, help="py-spy samples per second")
     ap.add_argument("--raw", type=Path, help="keep py-spy's raw output here")
+    ap.add_argument("--compute", choices=["process", "inline"], default="process",
+                    help="session host (FACETRACK_COMPUTE); inline runs in one worker here, "
+                    "so its frames' stages show in the event-loop process")
     args = ap.parse_args()
     spy = shutil.which("py-spy") or str(Path(sys.executable).with_name("py-spy"))
     if not Path(spy).exists():
         print("py-spy is not installed (pip install py-spy)", file=sys.stderr)
         return 2
     jpegs = bs.load_jpegs(100)
-    proc, port = bs.start_server(1, "process")
+    proc, port = bs.start_server(1, args.compute)
     raw = args.raw or Path(tempfile.mkdtemp(prefix="facetrack-prof-")) / "spy.txt"
     try:
         url = f"ws://127.0.0.1:{port}/v1/track"

@@ -68,7 +68,7 @@ from .protocol import (
     unpack_frame,
 )
 from .rooms import Publication, PublisherInfo, RoomHub, serve_watcher
-from .settings import WebSettings, compute_processes, settings_from_env
+from .settings import WebSettings, compute_processes, n_workers, settings_from_env
 from .webclient import add_web_client
 
 __all__ = ["create_app", "app_factory", "load_service_model"]
@@ -138,13 +138,23 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        if settings.workers > 1:
+        if n_workers(settings) > 1 or settings.compute == "inline":
             cv2.setNumThreads(1)  # one core per worker process; no nested thread pools
         pool = ThreadPoolExecutor(settings.compute_threads, thread_name_prefix="facetrack-track")
         n_compute = compute_processes(settings)
         loop = asyncio.get_running_loop()
         host: ThreadHost | ProcessHost
-        if settings.compute == "process":
+        if settings.compute == "inline":
+            loaded = model
+            if loaded is None:
+                loaded = await loop.run_in_executor(pool, load_service_model, settings)
+            host = ProcessHost(
+                settings.model_path, 1, n_detect=settings.detect_processes,
+                detect_nice=settings.detect_nice, heavy_pixels=settings.heavy_pixels,
+                inline_model=loaded,
+            )
+            await host.start()
+        elif settings.compute == "process":
             # The compute processes load the model themselves (they never build it); this
             # process needs none, unless the file is missing and must be built first.
             if model is None and not _model_file(settings).exists():

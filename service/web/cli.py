@@ -7,7 +7,7 @@ import os
 import sys
 import tempfile
 
-from .settings import settings_from_env
+from .settings import n_workers, settings_from_env
 
 __all__ = ["register", "MALLOC_MMAP_THRESHOLD", "WS_PING_INTERVAL_S", "WS_PING_TIMEOUT_S"]
 
@@ -32,8 +32,9 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     p.add_argument("--host", help="listen address (FACETRACK_HOST, default 127.0.0.1)")
     p.add_argument("--port", type=int, help="listen port (FACETRACK_PORT, default 8000)")
     p.add_argument("--workers", type=int,
-                   help="uvicorn worker processes (FACETRACK_WORKERS, default 1)")
-    p.add_argument("--compute", choices=["process", "thread"],
+                   help="uvicorn worker processes (FACETRACK_WORKERS; default: one per CPU with "
+                   "inline compute, else 1)")
+    p.add_argument("--compute", choices=["process", "thread", "inline"],
                    help="where sessions are tracked (FACETRACK_COMPUTE, default process)")
     p.add_argument("--compute-processes", type=int,
                    help="compute processes per worker (FACETRACK_COMPUTE_PROCESSES, "
@@ -70,22 +71,22 @@ def _serve(args: argparse.Namespace) -> int:
         load_model(settings.model_path)
     else:
         ensure_model(progress=lambda msg: print(f"facetrack serve: {msg}", file=sys.stderr))
-    if settings.workers > 1 or settings.compute == "process":
+    workers = n_workers(settings)
+    if workers > 1 or settings.compute != "thread":
         # One core per compute process (or worker); keep BLAS/OpenMP from oversubscribing.
         for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             os.environ.setdefault(var, "1")
     _bound_malloc()
-    if settings.workers > 1:
+    if workers > 1:
         if not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
             os.environ["PROMETHEUS_MULTIPROC_DIR"] = tempfile.mkdtemp(prefix="facetrack-prom-")
     from .edges import HttpProtocol, WebSocketProtocol
 
-    uvicorn.run(
-        "service.web.app:app_factory",
+    config = dict(
+        app="service.web.app:app_factory",
         factory=True,
         host=settings.host,
         port=settings.port,
-        workers=settings.workers,
         # header size limit, header timeout (431/408), no lingering on unread WebSockets
         http=HttpProtocol,
         ws=WebSocketProtocol,
@@ -98,6 +99,15 @@ def _serve(args: argparse.Namespace) -> int:
         ssl_certfile=str(settings.ssl_certfile) if settings.ssl_certfile else None,
         ssl_keyfile=str(settings.ssl_keyfile) if settings.ssl_keyfile else None,
     )
+    if settings.compute == "inline" and workers > 1:
+        from .balancer import serve_balanced
+
+        if not settings.rooms_redis_url:
+            print(f"facetrack serve: {workers} inline workers without FACETRACK_ROOMS_REDIS_URL: "
+                  "a room's publisher and watchers meet only on the same worker",
+                  file=sys.stderr)  # fmt: skip
+        return serve_balanced(config, workers, settings.host, settings.port)
+    uvicorn.run(**config, workers=workers)
     return 0
 
 

@@ -25,6 +25,7 @@ not import FastAPI.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import itertools
 import json
@@ -646,6 +647,83 @@ class _Child:
             self.proc.join(1.0)
 
 
+class _LocalChild:
+    """The event loop's own process as a compute "child": calls run on its thread, in turn.
+
+    The inline host (``compute=inline``): one uvicorn worker per core, each tracking its own
+    sessions' ordinary frames itself, so a frame never crosses a process boundary; the
+    expensive frames still go to the niced detection process. Calls wait in one FIFO and
+    run one per turn of the event loop (about a millisecond each): between two frames the
+    loop reads every socket that has data, so replies, drops of stale live frames and the
+    other sessions' messages never wait behind a whole round of sessions' frames. (uvicorn
+    reads a WebSocket's next message only after the app took the last one: running every
+    session's frame in one turn let a worker fall behind its sockets for good.)
+    """
+
+    proc = None
+
+    def __init__(self, model: Any) -> None:
+        global _MODEL
+        _MODEL = model
+        self.n_sessions = 0
+        self.alive = True
+        self._calls: collections.deque[tuple[Any, tuple[Any, ...], asyncio.Future[Any] | None]]
+        self._calls = collections.deque()
+        self._wake = asyncio.Event()
+        self._task: asyncio.Task[None] | None = None
+
+    async def start(self) -> None:
+        """Warm the tracker's compiled kernels up (the first frame's cost); start the turns."""
+        try:
+            TrackingSession.warm_up(_MODEL)
+        except Exception:  # only a first-frame cost is at stake
+            log.exception("warm-up failed (serving without it)")
+        self._task = asyncio.get_running_loop().create_task(self._run())
+
+    async def _run(self) -> None:
+        calls = self._calls
+        while True:
+            if not calls:
+                self._wake.clear()
+                await self._wake.wait()
+                continue
+            fn, args, fut = calls.popleft()
+            if fut is not None and fut.done():  # its caller is gone (a closed session)
+                continue
+            try:
+                value = fn(*args)
+            except Exception as exc:
+                if fut is not None:
+                    fut.set_exception(exc)
+            else:
+                if fut is not None:
+                    fut.set_result(value)
+            await asyncio.sleep(0)  # one call per turn: the loop polls the sockets now
+
+    async def call(self, fn: Any, *args: Any) -> Any:
+        """Run ``fn(*args)`` here at its turn; raises what it raised."""
+        if not self.alive:
+            raise ComputeLost("the worker is shutting down")
+        fut: asyncio.Future[Any] = asyncio.get_running_loop().create_future()
+        self._calls.append((fn, args, fut))
+        self._wake.set()
+        return await fut
+
+    def post(self, fn: Any, *args: Any) -> None:
+        """Run ``fn(*args)`` here at its turn; its result is dropped."""
+        self._calls.append((fn, args, None))
+        self._wake.set()
+
+    def close(self, timeout: float = 0.0) -> None:
+        """Stop the turns and drop every session held here."""
+        self.alive = False
+        if self._task is not None:
+            self._task.cancel()
+        self._calls.clear()
+        _SESSIONS.clear()
+        _UPLOADS.clear()
+
+
 class ProcessHost:
     """Sessions spread over ``n_processes`` spawned compute processes.
 
@@ -672,6 +750,7 @@ class ProcessHost:
         n_detect: int = 0,
         detect_nice: int = 10,
         heavy_pixels: int = 1 << 62,
+        inline_model: Any = None,
     ) -> None:
         if n_processes < 1:
             raise ValueError("n_processes must be at least 1")
@@ -679,7 +758,10 @@ class ProcessHost:
             raise ValueError("n_detect must be 0 or 1")
         self._ctx = multiprocessing.get_context("spawn")
         self._model_path = model_path
-        self.children = [_Child(self._ctx, model_path) for _ in range(n_processes)]
+        self.children: list[Any] = (
+            [_LocalChild(inline_model)] if inline_model is not None
+            else [_Child(self._ctx, model_path) for _ in range(n_processes)]
+        )
         self._detect_nice = detect_nice
         self.detector = _Child(self._ctx, model_path, detect_nice) if n_detect else None
         self.heavy_pixels = heavy_pixels

@@ -13,7 +13,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
-__all__ = ["WebSettings", "available_cpus", "compute_processes", "settings_from_env"]
+__all__ = ["WebSettings", "available_cpus", "compute_processes", "n_workers", "settings_from_env"]
 
 
 @dataclass(frozen=True)
@@ -46,11 +46,14 @@ class WebSettings:
         Accept permessage-deflate on WebSockets (``1``/``true``). Off by default: frames are
         JPEG/PNG, replies are small, and deflate costs more CPU per frame than the network
         saves on the links this service is for.
-    compute : {"process", "thread"}
+    compute : {"process", "inline", "thread"}
         Where a worker runs its sessions: ``process`` (default) spreads them over
         ``compute_processes`` spawned compute processes, least-loaded first, so the event loop
-        never waits for the tracker's GIL and every core works; ``thread`` runs them in a
-        thread pool inside the worker (one core per worker process).
+        never waits for the tracker's GIL and every core works; ``inline`` tracks them in the
+        worker's own event loop, one worker per CPU, each new connection handed to the worker
+        with the fewest (:mod:`service.web.balancer`): no process hop per frame, and rooms
+        across workers need ``rooms_redis_url``; ``thread`` runs them in a thread pool inside
+        the worker (one core per worker process).
     compute_processes : int
         Compute processes per worker (``process``); 0 (default): the CPUs this process may
         use (affinity and cgroup CPU quota) divided among the workers.
@@ -75,8 +78,9 @@ class WebSettings:
     model_path : Path or None
         A trained model to load; ``None``: the default model (built if absent).
     workers : int
-        uvicorn worker processes started by ``facetrack serve`` (default 1: one event loop
-        feeding the compute processes; more only with ``thread`` compute).
+        uvicorn worker processes started by ``facetrack serve``; 0 (default): one per CPU
+        with ``inline`` compute, else 1 (one event loop feeding the compute processes; more
+        only with ``thread`` compute).
     host, port : str, int
         Where ``facetrack serve`` listens.
     max_header_bytes : int
@@ -137,7 +141,7 @@ class WebSettings:
     max_upload_bytes: int = 512 * 1024 * 1024
     max_upload_frames: int = 100_000
     model_path: Path | None = None
-    workers: int = 1
+    workers: int = 0
     host: str = "127.0.0.1"
     port: int = 8000
     max_header_bytes: int = 64 * 1024
@@ -163,7 +167,6 @@ class WebSettings:
             "compute_threads",
             "max_upload_bytes",
             "max_upload_frames",
-            "workers",
             "max_header_bytes",
             "max_jpeg_scans",
             "max_watchers",
@@ -171,6 +174,8 @@ class WebSettings:
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"FACETRACK_{name.upper()} must be at least 1")
+        if self.workers < 0:
+            raise ValueError("FACETRACK_WORKERS must be 0 (automatic) or more")
         if self.ws_send_buffer_bytes < 0:
             raise ValueError("FACETRACK_WS_SEND_BUFFER_BYTES must be 0 (autotuning) or more")
         if self.detect_processes not in (0, 1):
@@ -184,7 +189,7 @@ class WebSettings:
         for name in ("idle_timeout_s", "send_timeout_s", "header_timeout_s", "body_timeout_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"FACETRACK_{name.upper()} must be positive")
-        if self.compute not in ("thread", "process"):
+        if self.compute not in ("thread", "process", "inline"):
             raise ValueError("FACETRACK_COMPUTE must be 'thread' or 'process'")
         if self.max_fps < 0:
             raise ValueError("FACETRACK_MAX_FPS must be 0 (unlimited) or positive")
@@ -267,4 +272,15 @@ def compute_processes(settings: WebSettings) -> int:
     ``settings.compute_processes`` when set; otherwise the CPUs shared out among the workers
     (at least one each).
     """
-    return settings.compute_processes or max(1, available_cpus() // settings.workers)
+    return settings.compute_processes or max(1, available_cpus() // n_workers(settings))
+
+
+def n_workers(settings: WebSettings) -> int:
+    """Worker processes ``facetrack serve`` runs.
+
+    ``settings.workers`` when set; otherwise one per CPU with ``inline`` compute (each worker
+    tracks its own sessions) and one with ``process`` or ``thread`` compute.
+    """
+    if settings.workers:
+        return settings.workers
+    return available_cpus() if settings.compute == "inline" else 1

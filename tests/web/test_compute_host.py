@@ -190,3 +190,64 @@ def test_lost_detection_process_closes_its_sessions_1011_and_is_replaced(app_fac
             d.send_bytes(frame(0, 0, jpegs[2]))
             assert recv_reply(d)[0]["status"] == "tracking"
             assert host.detector is not victim and host.detector.alive
+
+
+# ------------------------------------------------------------------ inline compute (one worker)
+
+
+def _stream_chunks(app, jpegs, n=8):
+    """Statuses and FBA chunks of ``n`` frames of one session through ``app``."""
+    out = []
+    with TestClient(app) as c, c.websocket_connect(URL) as ws:
+        open_session(ws)
+        for i in range(n):
+            ws.send_bytes(frame(i, i * 40, jpegs[i]))
+            msg, chunk = recv_reply(ws)
+            out.append((msg["status"], msg["faps"], chunk))
+        return out, app.state.host
+
+
+def test_inline_host_tracks_in_the_worker_and_detects_in_the_niced_process(app_factory, jpegs):
+    """``compute=inline``: ordinary frames are tracked in the worker itself (no compute
+    process), the detection frames in the niced detection process, and the replies are the
+    same bytes as the thread host's."""
+    from service.web.compute import _LocalChild
+
+    inline, host = _stream_chunks(app_factory(compute="inline", detect_processes=1), jpegs)
+    assert isinstance(host.children[0], _LocalChild) and host.detector is not None
+    assert host.n_moves == 2  # to the detection process for the first frame, then home
+    assert all(status == "tracking" for status, _, _ in inline)
+    reference, _ = _stream_chunks(app_factory(compute="thread"), jpegs)
+    assert inline == reference
+
+
+def test_inline_calls_take_one_event_loop_turn_each(model):
+    """The inline child runs one call per turn of the loop, so the loop polls its sockets
+    between any two frames (a round of sessions never runs back to back)."""
+    import asyncio
+
+    from service.web.compute import _LocalChild
+
+    async def run():
+        child = _LocalChild(model)
+        await child.start()
+        events: list[str] = []
+        loop = asyncio.get_running_loop()
+        stop = False
+
+        def tick():
+            events.append("turn")
+            if not stop:
+                loop.call_soon(tick)
+
+        loop.call_soon(tick)
+        results = await asyncio.gather(*(child.call(events.append, f"call{i}") for i in range(5)))
+        stop = True
+        child.close()
+        return events, results
+
+    events, results = asyncio.run(run())
+    calls = [i for i, e in enumerate(events) if e.startswith("call")]
+    assert [events[i] for i in calls] == [f"call{i}" for i in range(5)]  # in order
+    assert all(b - a >= 2 for a, b in zip(calls, calls[1:], strict=False))  # a turn between
+    assert results == [None] * 5

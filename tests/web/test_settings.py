@@ -51,13 +51,16 @@ def test_serve_subcommand_is_registered():
 
 
 def test_compute_and_websocket_settings():
-    from service.web.settings import available_cpus, compute_processes
+    from service.web.settings import available_cpus, compute_processes, n_workers
 
     s = settings_from_env({"FACETRACK_WS_DEFLATE": "true", "FACETRACK_COMPUTE_PROCESSES": "3"})
     assert s.ws_deflate is True and compute_processes(s) == 3
     assert settings_from_env({"FACETRACK_WS_DEFLATE": "0"}).ws_deflate is False
     d = WebSettings()
-    assert d.compute == "process" and d.workers == 1 and d.ws_deflate is False
+    assert d.compute == "process" and d.workers == 0 and d.ws_deflate is False
+    assert n_workers(d) == 1 and n_workers(WebSettings(compute="thread")) == 1
+    assert n_workers(WebSettings(compute="inline")) == available_cpus()
+    assert n_workers(WebSettings(compute="inline", workers=3)) == 3
     assert compute_processes(d) == available_cpus() >= 1
     assert compute_processes(WebSettings(workers=2)) == max(1, available_cpus() // 2)
     with pytest.raises(ValueError, match="FACETRACK_WS_DEFLATE"):
