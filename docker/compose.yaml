@@ -58,6 +58,9 @@ services:
       # Each replica is one uvicorn process: scale with --scale, not workers, so the balancer
       # sees every process and a crash takes one session group down, not all.
       FACETRACK_WORKERS: ${FACETRACK_WORKERS:-1}
+      # The worker tracks its own sessions (no process hop per frame); expensive frames go to
+      # its niced detection process. Rooms across workers and replicas go through the relay.
+      FACETRACK_COMPUTE: ${FACETRACK_COMPUTE:-inline}
       FACETRACK_COMPUTE_THREADS: ${FACETRACK_COMPUTE_THREADS:-1}
       # uvicorn's WebSocket message limit (ws_max_size) is set from this by `facetrack serve`.
       FACETRACK_MAX_MESSAGE_BYTES: ${FACETRACK_MAX_MESSAGE_BYTES:-4194304}

@@ -8,6 +8,8 @@ data:
   FACETRACK_MODEL_DIR: /models
   # One uvicorn process per pod: the HPA scales pods, not workers.
   FACETRACK_WORKERS: "1"
+  # The worker tracks its own sessions (no process hop per frame; BENCHMARKS.md).
+  FACETRACK_COMPUTE: inline
   FACETRACK_COMPUTE_THREADS: "1"
   # Also uvicorn's WebSocket message limit (facetrack serve passes it as ws_max_size).
   FACETRACK_MAX_MESSAGE_BYTES: "4194304"

@@ -11,16 +11,19 @@ back into image pixels with the frame's inverse linear part.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
-from .features import FrameSpec, sample_descriptors
+from .face import read_out
+from .features import FrameSpec, _sample, sample_descriptors
 
-__all__ = ["LandmarkRefiner", "train_refiner"]
+__all__ = ["LandmarkRefiner", "refine_tail", "train_refiner"]
 
 
 @dataclass(frozen=True)
@@ -52,6 +55,58 @@ class LandmarkRefiner:
         det = a * d - b * c
         inv_t = np.array([[d, -c], [-b, a]]) / det  # (lin^-1)^T of the 2x2 linear part
         return points + df.astype(np.float64) @ inv_t, df
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _refine_kernel(maps, affine, points, first_offset, cell, grid, clip, weights, offset):
+    """:meth:`LandmarkRefiner.refine` in one call: refined points and frame corrections."""
+    n_pts = points.shape[0]
+    a, b, c, d = affine[0, 0], affine[0, 1], affine[1, 0], affine[1, 1]
+    pf = np.empty((n_pts, 2))
+    for p in range(n_pts):
+        x, y = points[p, 0], points[p, 1]
+        pf[p, 0] = a * x + b * y + affine[0, 2]
+        pf[p, 1] = c * x + d * y + affine[1, 2]
+    desc = _sample(maps, pf, first_offset, cell, grid, clip)
+    n_d = desc.shape[1]
+    df = np.empty((n_pts, 2), np.float32)
+    for p in range(n_pts):  # the per-point (1, D) @ (D, 2) products, float32 as numpy's
+        s0 = np.float32(0.0)
+        s1 = np.float32(0.0)
+        for j in range(n_d):
+            v = desc[p, j]
+            s0 += v * weights[p, j, 0]
+            s1 += v * weights[p, j, 1]
+        df[p, 0] = s0 + offset[p, 0]
+        df[p, 1] = s1 + offset[p, 1]
+    det = a * d - b * c
+    out = np.empty((n_pts, 2))
+    lengths = np.empty(n_pts, np.float32)
+    for p in range(n_pts):  # back to image pixels: points + df @ (lin^-1)^T
+        dx, dy = np.float64(df[p, 0]), np.float64(df[p, 1])
+        out[p, 0] = points[p, 0] + (dx * d - dy * b) / det
+        out[p, 1] = points[p, 1] + (-dx * c + dy * a) / det
+        lengths[p] = np.float32(math.sqrt(np.float64(df[p, 0] * df[p, 0] + df[p, 1] * df[p, 1])))
+    return out, lengths
+
+
+def refine_tail(refiner: LandmarkRefiner, maps: NDArray, spec: FrameSpec,
+                affine: NDArray[np.float64], theta: NDArray[np.float64], geom: object,
+                head: object) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
+    """After a fit: the mesh read-out and its refinement, in two compiled calls.
+
+    Returns the vertices ``(N, 3)``, their projection ``(N, 2)``, the markup head's read-out
+    ``(P, 2)`` (as :func:`read_out`), the refined points ``(P, 2)`` and the corrections'
+    lengths ``(P,)`` in frame pixels (as :meth:`LandmarkRefiner.refine`, whose ``df`` they
+    are the norms of).
+    """
+    verts, pts, lms0 = read_out(theta, geom._flat_mean, geom._flat_basis,  # type: ignore
+                                head.anchors, head.offsets)  # type: ignore[attr-defined]
+    m = maps if maps.dtype == np.float32 else maps.astype(np.float32)
+    lms, lengths = _refine_kernel(np.ascontiguousarray(m), affine, lms0,
+                                  spec.cell_offsets_first, spec.cell, spec.grid,
+                                  np.float32(spec.clip), refiner.weights, refiner.offset)
+    return verts, pts, lms0, lms, lengths
 
 
 def train_refiner(

@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 
 from .face import AU, N_POSE, SU, project_points, read_out
 from .model import ActiveModel
+from .refine import refine_tail
 from .sdm import run_cascade
 from .types import Box, Pose, TrackResult, TrackStatus
 
@@ -421,6 +422,8 @@ class Tracker:
 
     _last_err: float = field(default=float("nan"), init=False, repr=False)
     _lms: NDArray[np.float64] | None = field(default=None, init=False, repr=False)
+    # the last fit's (theta, vertices, projection, read-out), for _result of that same theta
+    _readout: tuple | None = field(default=None, init=False, repr=False)
 
     def _start(self, prev: NDArray[np.float64]) -> NDArray[np.float64]:
         th = prev.copy()
@@ -449,11 +452,10 @@ class Tracker:
         head = m.heads.get("ibug68")
         if m.refiner is None or head is None:
             return th, m.quality.predict(phi), len(m.stages), None
-        g = m.geom
-        _, _, lms0 = read_out(th, g._flat_mean, g._flat_basis,  # type: ignore[attr-defined]
-                              head.anchors, head.offsets)  # head.points, compiled
-        lms, df = m.refiner.refine(frame[0], m.spec, frame[1], lms0)
-        err = m.quality.predict(phi, np.sqrt((df * df).sum(axis=1)))
+        verts, pts, lms0, lms, lengths = refine_tail(m.refiner, frame[0], m.spec, frame[1], th,
+                                                     m.geom, head)
+        self._readout = (th, verts, pts, lms0)  # _result reuses it for the same parameters
+        err = m.quality.predict(phi, lengths)
         return th, err, len(m.stages), lms if self.options.refine_landmarks else None
 
     def _fit_from(self, image, theta0) -> Candidate:
@@ -551,6 +553,8 @@ class Tracker:
         if head is None:
             verts = g.vertices(th[SU], th[AU])
             pts, lms0 = project_points(verts, th[:N_POSE]), np.zeros((0, 2))
+        elif self._readout is not None and self._readout[0] is th:  # from the fit
+            _, verts, pts, lms0 = self._readout
         else:  # the read-out points are anchor vertices plus offsets: one compiled call
             verts, pts, lms0 = read_out(th, g._flat_mean, g._flat_basis,  # type: ignore[attr-defined]
                                         head.anchors, head.offsets)
