@@ -65,6 +65,15 @@ export default function () {
     socket.on("open", () => socket.send(JSON.stringify(hello)));
     socket.on("binaryMessage", () => {});
     socket.on("message", (text) => {
+      if (text.startsWith('{"type":"frame"')) {  // the frame replies, without a JSON parse
+        const seq = parseInt(text.slice(text.indexOf('"seq":') + 6), 10);
+        const tags = { seq: String(seq) };
+        rtt.add(Date.now() - sentAt[seq], tags);
+        const at = (key) => parseFloat(text.slice(text.indexOf(key) + key.length));
+        srv.add(at('"latency_ms":'), tags);
+        trk.add(at('"track_ms":'), tags);
+        return;
+      }
       const msg = JSON.parse(text);
       if (msg.type === "ready") {
         socket.setTimeout(() => {
@@ -86,7 +95,7 @@ export default function () {
             socket.setTimeout(tick, Math.max(1, t0 + i * 40 - Date.now()));
           };
           tick();
-        }, phaseMs);
+        }, Math.max(1, phaseMs));
       } else if (msg.type === "frame") {
         const tags = { seq: String(msg.seq) };
         rtt.add(Date.now() - sentAt[msg.seq], tags);
