@@ -85,6 +85,9 @@ class Frame:
     t_recv: float
     n_pixels: int = 0  # width x height from the image header (0: not known)
     snapshot: bool = False  # return the projected mesh points too (a room's snapshot)
+    # (width, height) when the receiver already ran check_payload on this payload with the
+    # session's spec: the decode skips the header walk (None: it checks)
+    checked: tuple[int, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -117,7 +120,8 @@ def track_frame(
     colour = session.wants_colour
     half_ok = spec.reduced_decode and not colour and spec.encoding is FrameEncoding.JPEG
     scale = session.decode_scale() if half_ok else 1
-    image, full_shape = decode_frame(spec, frame.payload, colour=colour, scale=scale)
+    image, full_shape = decode_frame(spec, frame.payload, colour=colour, scale=scale,
+                                     checked=frame.checked)
     if frame.flags & FrameFlag.INTRA:
         session.force_intra()
     n_reinits = session.n_reinits

@@ -405,7 +405,8 @@ def decode_payload(
 
 
 def decode_frame(
-    spec: FrameSpec, data: bytes | memoryview, *, colour: bool = True, scale: int = 1
+    spec: FrameSpec, data: bytes | memoryview, *, colour: bool = True, scale: int = 1,
+    checked: tuple[int, int] | None = None,
 ) -> tuple[NDArray[np.uint8], tuple[int, int]]:
     """Check and decode one payload to an image for the tracker; also the frame's full size.
 
@@ -422,6 +423,10 @@ def decode_frame(
         2: a grey JPEG is decoded at half size by libjpeg's DCT scaling (its pixel ``j`` is
         the mean of full pixels ``2j, 2j + 1``); other frames ignore it. The full size is
         the header's, which is checked as always.
+    checked : (int, int), optional
+        The ``(width, height)`` that :func:`check_payload` returned for this very payload and
+        ``spec`` where the frame was received: its header walk is not repeated. The decode
+        checks remain (truncation, PNG inflation, the decoded size against the header's).
 
     Returns
     -------
@@ -436,7 +441,7 @@ def decode_frame(
         Any :func:`check_payload` error, ``UNDECODABLE``, or ``TOO_COMPLEX`` for a PNG whose
         data inflates past its declared size.
     """
-    width, height = check_payload(spec, data)
+    width, height = checked if checked is not None else check_payload(spec, data)
     buf = np.frombuffer(data, dtype=np.uint8)
     if spec.encoding is FrameEncoding.GREY:
         grey = buf.reshape(height, width)

@@ -125,3 +125,22 @@ def test_still_headers_claiming_huge_sizes_are_read_without_decoding(header):
 def test_still_size_of_other_bytes_is_none():
     for data in (b"", b"BM", b"P7 1 2", b"II*\x00\xff\xff\xff\xff", b"hello world"):
         assert still_size(data) is None
+
+
+def test_decode_with_a_checked_header_skips_only_the_header_walk():
+    """``checked`` (the receiver's check_payload result) skips the header walk; the decode's
+    own checks stay: a truncated JPEG is still refused, the image is the same."""
+    import cv2
+
+    from service.web.frames import FrameError, FrameSpec, check_payload, decode_frame
+    from service.web.protocol import FrameEncoding
+
+    img = (np.arange(64 * 48 * 3) % 251).astype(np.uint8).reshape(48, 64, 3)
+    jpg = cv2.imencode(".jpg", img)[1].tobytes()
+    spec = FrameSpec(FrameEncoding.JPEG, None, None, 1 << 24)
+    size = check_payload(spec, jpg)
+    a, sa = decode_frame(spec, jpg, colour=False)
+    b, sb = decode_frame(spec, jpg, colour=False, checked=size)
+    assert sa == sb == (48, 64) and np.array_equal(a, b)
+    with pytest.raises(FrameError):
+        decode_frame(spec, jpg[:-40], colour=False, checked=size)

@@ -412,9 +412,9 @@ def test_reduced_decode_setting_tracks_the_same_face(app_factory, clip_frames):
     scales = []
     real = compute.decode_frame
 
-    def spy(spec, data, *, colour=True, scale=1):
+    def spy(spec, data, *, colour=True, scale=1, checked=None):
         scales.append(scale)
-        return real(spec, data, colour=colour, scale=scale)
+        return real(spec, data, colour=colour, scale=scale, checked=checked)
 
     def run(**kw):
         with TestClient(app_factory(**kw)) as c, c.websocket_connect(URL) as ws:
