@@ -57,6 +57,27 @@ class LandmarkRefiner:
         return points + df.astype(np.float64) @ inv_t, df
 
 
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})
+def _products(desc, weights, offset):
+    """The per-point ``(1, D) @ (D, 2)`` products plus offsets, float32.
+
+    Reassociated (vectorised) sums: the order differs from numpy's matmul in the last bits
+    only (corrections of a few hundredths of a pixel are equal to ~1e-6 px).
+    """
+    n_pts, n_d = desc.shape
+    df = np.empty((n_pts, 2), np.float32)
+    for p in range(n_pts):
+        s0 = np.float32(0.0)
+        s1 = np.float32(0.0)
+        for j in range(n_d):
+            v = desc[p, j]
+            s0 += v * weights[p, j, 0]
+            s1 += v * weights[p, j, 1]
+        df[p, 0] = s0 + offset[p, 0]
+        df[p, 1] = s1 + offset[p, 1]
+    return df
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def _refine_kernel(maps, affine, points, first_offset, cell, grid, clip, weights, offset):
     """:meth:`LandmarkRefiner.refine` in one call: refined points and frame corrections."""
@@ -68,17 +89,7 @@ def _refine_kernel(maps, affine, points, first_offset, cell, grid, clip, weights
         pf[p, 0] = a * x + b * y + affine[0, 2]
         pf[p, 1] = c * x + d * y + affine[1, 2]
     desc = _sample(maps, pf, first_offset, cell, grid, clip)
-    n_d = desc.shape[1]
-    df = np.empty((n_pts, 2), np.float32)
-    for p in range(n_pts):  # the per-point (1, D) @ (D, 2) products, float32 as numpy's
-        s0 = np.float32(0.0)
-        s1 = np.float32(0.0)
-        for j in range(n_d):
-            v = desc[p, j]
-            s0 += v * weights[p, j, 0]
-            s1 += v * weights[p, j, 1]
-        df[p, 0] = s0 + offset[p, 0]
-        df[p, 1] = s1 + offset[p, 1]
+    df = _products(desc, weights, offset)
     det = a * d - b * c
     out = np.empty((n_pts, 2))
     lengths = np.empty(n_pts, np.float32)
