@@ -41,7 +41,7 @@ from bench_peers import log  # noqa: E402
 from service import settings  # noqa: E402
 from service.core.face import AU, N_POSE  # noqa: E402
 from service.core.model import load_model  # noqa: E402
-from service.core.tracker import Tracker  # noqa: E402
+from service.core.tracker import Tracker, TrackerOptions  # noqa: E402
 from service.core.types import AU_NAMES  # noqa: E402
 from service.core.video import read_frames  # noqa: E402
 
@@ -71,7 +71,7 @@ def synth(models: dict, n_seq: int, rng) -> dict:
     acc, _ = fit_dataset(data, data / "candide3" / "candide3.wfm", n_workers=1,
                          anns=[anns[i] for i in pick])
     stills = [a for a in acc if abs(a.theta[0]) < 0.3 and abs(a.theta[1]) < 0.35][:n_seq]
-    geom = next(iter(models.values())).geom
+    geom = next(iter(models.values()))[0].geom
     out: dict = {"n_sequences": len(stills), "stills": [a.ann.image_path.name for a in stills]}
     rows = {n: {"pitch_err": [], "yaw_err": [], "roll_err": [], "pitch_dev_max": [],
                 "dev": [], "au": [], "lost": 0} for n in models}
@@ -82,8 +82,8 @@ def synth(models: dict, n_seq: int, rng) -> dict:
         for _, start, length, _ in EXPRESSION_SCHEDULE:
             on[start:start + length] = True
         true_au = np.stack([f.theta[AU] - frames[0].theta[AU] for f in frames])
-        for name, m in models.items():
-            tr = Tracker(m)
+        for name, (m, opt) in models.items():
+            tr = Tracker(m, opt)
             pose = np.full((len(frames), N_POSE), np.nan)
             for k, f in enumerate(frames):
                 r = tr.track(f.image, f.timestamp_ms)
@@ -151,8 +151,8 @@ def clips(models: dict, max_frames: int | None) -> dict:
 
     data = settings.data_dir()
     peer = Peer()
-    geom = next(iter(models.values())).geom
-    su_mean = next(iter(models.values())).su_mean
+    geom = next(iter(models.values()))[0].geom
+    su_mean = next(iter(models.values()))[0].su_mean
     out: dict = {}
     for clip in CLIPS:
         frames = list(read_frames(data / "faces" / clip, max_frames))
@@ -174,8 +174,8 @@ def clips(models: dict, max_frames: int | None) -> dict:
             th_prev = independent_pose(p, geom, su_mean, th_prev)
             ind[k] = np.degrees(th_prev[:3])
         row: dict = {"frames": len(frames)}
-        for name, m in models.items():
-            tr = Tracker(m)
+        for name, (m, opt) in models.items():
+            tr = Tracker(m, opt)
             pose = np.full((len(frames), 3), np.nan)
             aus = np.full((len(frames), 7), np.nan)
             for k, f in enumerate(frames):
@@ -247,7 +247,8 @@ def tables(res: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--models", nargs="+", default=[f"current={settings.default_model_path()}"])
+    ap.add_argument("--models", nargs="+", default=[f"current={settings.default_model_path()}"],
+                    help="name=path.npz[:rigid] ...")
     ap.add_argument("--sections", default="synth,clips")
     ap.add_argument("--n-synth", type=int, default=8)
     ap.add_argument("--max-frames", type=int, default=None, help="per clip")
@@ -261,7 +262,10 @@ def main(argv=None) -> int:
     models = {}
     for spec in args.models:
         name, path = spec.split("=", 1)
-        models[name] = load_model(Path(path), accept_older=True)
+        path, _, flag = path.partition(":")
+        m = load_model(Path(path), accept_older=True)
+        # rigid: the same model reporting the rigid points' pitch (TrackerOptions.rigid_pitch)
+        models[name] = (m, TrackerOptions(rigid_pitch=flag == "rigid"))
     res: dict = {"command": " ".join(sys.argv)}
     sections = set(args.sections.split(","))
     if "synth" in sections:

@@ -147,3 +147,70 @@ def read_out(th, flat_mean, flat_basis, anchors, offsets):  # noqa: D417
         lms[j, 0] = v0 * a00 + v1 * a01 + v2 * a02 + tx
         lms[j, 1] = v0 * a10 + v1 * a11 + v2 * a12 + ty
     return verts, pts, lms
+
+
+#: iBUG-68 points that expression does not move: the eye corners, the nose bridge and tip.
+#: (The nostrils and subnasale move with the upper lip raiser; the eyes' lids do not move
+#: their corners.)
+RIGID_LANDMARKS = np.array([36, 39, 42, 45, 27, 28, 29, 30], dtype=np.int64)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _project_pose(p, model_pts, out):
+    cx, sx = math.cos(p[0]), math.sin(p[0])
+    cy, sy = math.cos(p[1]), math.sin(p[1])
+    cz, sz = math.cos(p[2]), math.sin(p[2])
+    s = p[5]
+    a00, a01, a02 = cz * cy * s, (cz * sy * sx - sz * cx) * s, (cz * sy * cx + sz * sx) * s
+    a10, a11, a12 = sz * cy * -s, (sz * sy * sx + cz * cx) * -s, (sz * sy * cx - cz * sx) * -s
+    for i in range(model_pts.shape[0]):
+        v0, v1, v2 = model_pts[i, 0], model_pts[i, 1], model_pts[i, 2]
+        out[2 * i] = v0 * a00 + v1 * a01 + v2 * a02 + p[3]
+        out[2 * i + 1] = v0 * a10 + v1 * a11 + v2 * a12 + p[4]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def rigid_pose(model_pts, targets, p0, n_iter=8):  # noqa: D417
+    """Weak-perspective pose ``(6,)`` projecting ``model_pts`` ``(K, 3)`` onto ``targets``.
+
+    Least squares over the ``(K, 2)`` targets: Gauss-Newton with a small damping, from
+    ``p0``.
+    """
+    k = model_pts.shape[0]
+    p = p0.copy()
+    r = np.empty(2 * k)
+    rh = np.empty(2 * k)
+    jac = np.empty((2 * k, 6))
+    for _ in range(n_iter):
+        _project_pose(p, model_pts, r)
+        for i in range(k):
+            r[2 * i] -= targets[i, 0]
+            r[2 * i + 1] -= targets[i, 1]
+        for j in range(6):
+            h = 1e-6 * max(1.0, abs(p[j]))
+            q = p.copy()
+            q[j] += h
+            _project_pose(q, model_pts, rh)
+            for i in range(k):
+                jac[2 * i, j] = (rh[2 * i] - targets[i, 0] - r[2 * i]) / h
+                jac[2 * i + 1, j] = (rh[2 * i + 1] - targets[i, 1] - r[2 * i + 1]) / h
+        a = jac.T @ jac
+        for j in range(6):
+            a[j, j] *= 1.0 + 1e-3
+        step = np.linalg.solve(a, jac.T @ r)
+        p -= step
+        if abs(step[0]) + abs(step[1]) + abs(step[2]) < 1e-7:
+            break
+    return p
+
+
+def rigid_model_points(th, flat_mean, flat_basis, anchors, offsets, au0, rows=RIGID_LANDMARKS):
+    """Model-frame positions of markup points ``rows`` on the person's neutral face.
+
+    The markup head's anchor vertex plus offset of each point, on the mesh with the shape
+    units of ``th`` and the action units ``au0`` (the person's resting expression).
+    """
+    coeffs = np.array(th[N_POSE:], dtype=np.float64)
+    coeffs[AU.start - N_POSE:AU.stop - N_POSE] = au0
+    verts = (flat_mean + flat_basis @ coeffs).reshape(-1, 3)
+    return verts[anchors[rows]] + offsets[rows]

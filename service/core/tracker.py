@@ -19,7 +19,16 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from .face import AU, N_POSE, SU, project_points, read_out
+from .face import (
+    AU,
+    N_POSE,
+    RIGID_LANDMARKS,
+    SU,
+    project_points,
+    read_out,
+    rigid_model_points,
+    rigid_pose,
+)
 from .model import ActiveModel
 from .refine import refine_tail
 from .sdm import run_cascade
@@ -70,6 +79,15 @@ class TrackerOptions:
         Report the model's locally refined iBUG-68 points (``refine.py``) when it has a
         refinement; False reports the markup head's read-out of the mesh (the fit-quality
         estimate is the same either way).
+    rigid_pitch : bool
+        Report the head pitch of a rigid fit: the person's neutral face (its shape units,
+        its resting action units) posed so that its eye corners and nose bridge and tip
+        match the refined landmarks (:func:`face.rigid_pose`), instead of the cascade's own
+        pitch, which trades off against the mouth's action units. The fit itself, its mesh
+        and units are unchanged. Off by default: measured (BENCHMARKS.md, issue 10 session
+        5) it lowers the spread of the pitch against an independent estimate on 4 of 5
+        clips but raises the pitch error on the synthetic renders, and its difference still
+        correlates with the action units.
     """
 
     mode: str = "default"
@@ -86,6 +104,7 @@ class TrackerOptions:
     rotated_search_every: int = 3
     max_detect_side: int = 640
     refine_landmarks: bool = True
+    rigid_pitch: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in ("default", "paper"):
@@ -545,6 +564,18 @@ class Tracker:
                     str(self.model.info.get("data_hash", "")),
                     tuple(float(v) for v in self._au0))
 
+    def _rigid_pitch(self, th: NDArray[np.float64], lms: NDArray[np.float64], head
+                     ) -> NDArray[np.float64]:
+        """The fit's pose with the pitch of the rigid points' fit (see ``rigid_pitch``)."""
+        g = self.model.geom
+        pts = rigid_model_points(th, g._flat_mean, g._flat_basis,  # type: ignore[attr-defined]
+                                 head.anchors, head.offsets, self._au0)
+        p = rigid_pose(pts, np.ascontiguousarray(lms[RIGID_LANDMARKS]), th[:N_POSE].copy())
+        pose = th[:N_POSE].copy()
+        if np.isfinite(p[0]) and abs(p[0] - th[0]) < 0.35:  # 20 degrees: else the fit's
+            pose[0] = p[0]
+        return pose
+
     def _result(self, status: TrackStatus, ts: int, th: NDArray[np.float64], err: float,
                 n_iters: int, ms: float, lms: NDArray[np.float64] | None = None
                 ) -> TrackResult:
@@ -558,9 +589,12 @@ class Tracker:
         else:  # the read-out points are anchor vertices plus offsets: one compiled call
             verts, pts, lms0 = read_out(th, g._flat_mean, g._flat_basis,  # type: ignore[attr-defined]
                                         head.anchors, head.offsets)
+        pose = th[:N_POSE]
         if lms is None:  # no refined read-out from the fit: the markup head's
             lms = lms0
-        return TrackResult(status=status, timestamp_ms=ts, pose=Pose.from_array(th[:N_POSE]),
+        elif self.options.rigid_pitch and head is not None and status is TrackStatus.TRACKING:
+            pose = self._rigid_pitch(th, lms, head)
+        return TrackResult(status=status, timestamp_ms=ts, pose=Pose.from_array(pose),
                            action_units=th[AU] - self._au0, shape_units=th[SU].copy(),
                            points=pts,
                            vertices=verts, landmarks=lms, error=float(err),
