@@ -162,6 +162,57 @@ class HttpProtocol(HttpToolsProtocol):
             self._arm()
 
 
+class _CorkedTransport:
+    """A transport whose writes within one turn of the event loop go out as one write.
+
+    A frame reply is two WebSocket messages (the JSON, then the FBA chunk), each written by
+    uvicorn as it is sent: two system calls and two TCP segments per frame. Here the bytes
+    written in one turn are joined and written at its end (or before anything that closes or
+    measures the transport). Everything else is the wrapped transport's.
+    """
+
+    __slots__ = ("_t", "_pending", "_loop")
+
+    def __init__(self, transport: Any) -> None:
+        self._t = transport
+        self._pending: list[bytes] = []
+        self._loop = asyncio.get_running_loop()
+
+    def write(self, data: bytes) -> None:
+        if not self._pending:
+            self._loop.call_soon(self._flush)
+        self._pending.append(data)
+
+    def writelines(self, lines: Any) -> None:
+        for data in lines:
+            self.write(data)
+
+    def _flush(self) -> None:
+        if self._pending:
+            data = b"".join(self._pending) if len(self._pending) > 1 else self._pending[0]
+            self._pending.clear()
+            if not self._t.is_closing():
+                self._t.write(data)
+
+    def get_write_buffer_size(self) -> int:
+        return self._t.get_write_buffer_size() + sum(len(d) for d in self._pending)
+
+    def close(self) -> None:
+        self._flush()
+        self._t.close()
+
+    def write_eof(self) -> None:
+        self._flush()
+        self._t.write_eof()
+
+    def abort(self) -> None:
+        self._pending.clear()
+        self._t.abort()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._t, name)
+
+
 class WebSocketProtocol(WebSocketsSansIOProtocol):
     """uvicorn's websockets (sans-I/O) protocol that never lingers on a client not reading."""
 
@@ -173,11 +224,12 @@ class WebSocketProtocol(WebSocketsSansIOProtocol):
         self.send_buffer_bytes = edge_settings().ws_send_buffer_bytes
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        """Cap the connection's kernel send buffer.
+        """Cap the connection's kernel send buffer; join each turn's writes into one.
 
         A client that stops reading then holds at most this much of the server's memory,
         and its send timeout starts that soon.
         """
+        transport = _CorkedTransport(transport)  # type: ignore[assignment]
         super().connection_made(transport)
         sock = transport.get_extra_info("socket")
         if sock is not None and self.send_buffer_bytes:

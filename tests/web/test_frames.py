@@ -144,3 +144,55 @@ def test_decode_with_a_checked_header_skips_only_the_header_walk():
     assert sa == sb == (48, 64) and np.array_equal(a, b)
     with pytest.raises(FrameError):
         decode_frame(spec, jpg[:-40], colour=False, checked=size)
+
+
+def test_corked_transport_joins_a_turns_writes_and_flushes_before_closing():
+    """The WebSocket transport wrapper (``edges._CorkedTransport``): the writes of one turn
+    of the loop go out as one write, in order; close and write_eof flush first; abort drops
+    what is pending; the buffer size counts it."""
+    import asyncio
+
+    from service.web.edges import _CorkedTransport
+
+    class Fake:
+        def __init__(self):
+            self.writes, self.events, self.closing = [], [], False
+
+        def write(self, data):
+            self.writes.append(data)
+
+        def close(self):
+            self.events.append(("close", len(self.writes)))
+            self.closing = True
+
+        def abort(self):
+            self.events.append(("abort", len(self.writes)))
+
+        def is_closing(self):
+            return self.closing
+
+        def get_write_buffer_size(self):
+            return 0
+
+        def get_extra_info(self, name):
+            return name
+
+    async def run():
+        f = Fake()
+        t = _CorkedTransport(f)
+        t.write(b"text")
+        t.write(b"chunk")
+        assert f.writes == [] and t.get_write_buffer_size() == 9
+        await asyncio.sleep(0)
+        assert f.writes == [b"textchunk"]
+        t.write(b"close frame")
+        t.close()  # flushed before the close
+        assert f.writes[-1] == b"close frame" and f.events == [("close", 2)]
+        g = Fake()
+        u = _CorkedTransport(g)
+        u.write(b"never")
+        u.abort()
+        await asyncio.sleep(0)
+        assert g.writes == [] and u.get_extra_info("socket") == "socket"
+
+    asyncio.run(run())
