@@ -435,10 +435,14 @@ class TrackClient:
             if pending is not None:
                 await self._deliver(pending, msg)
             return
-        obj = json.loads(msg)
-        kind = obj.get("type")
+        if msg.startswith('{"type":"frame"'):  # the server writes the type first: parse once
+            kind, obj = "frame", None
+        else:
+            obj = json.loads(msg)
+            kind = obj.get("type")
         if kind == "frame":
-            reply = FrameReply.model_validate(obj)
+            reply = (FrameReply.model_validate_json(msg) if obj is None
+                     else FrameReply.model_validate(obj))
             if reply.fba_bytes:
                 self._pending_chunk = reply  # its chunk is the next (binary) message
             else:
