@@ -33,6 +33,9 @@ import sys
 import time
 from typing import Any
 
+import uvicorn
+from uvicorn.config import STARTUP_FAILURE
+
 __all__ = ["serve_balanced"]
 
 log = logging.getLogger("facetrack.balancer")
@@ -164,10 +167,7 @@ def serve_balanced(
 
 def _worker_main(index: int, chan: socket.socket, slots: Any, config_kwargs: dict[str, Any]
                  ) -> None:
-    import uvicorn
-
-    server = _HandoffServer(uvicorn.Config(**config_kwargs), chan, slots, index)
-    server.run()
+    _HandoffServer(uvicorn.Config(**config_kwargs), chan, slots, index).run()
 
 
 class _CountingSet(set):
@@ -190,88 +190,81 @@ class _CountingSet(set):
         self._changed()
 
 
-def _server_class() -> type:
-    import uvicorn
-    from uvicorn.config import STARTUP_FAILURE
+class _HandoffServer(uvicorn.Server):
+    """A uvicorn server whose connections come from the acceptor, not from a socket."""
 
-    class HandoffServer(uvicorn.Server):
-        """A uvicorn server whose connections come from the acceptor, not from a socket."""
+    def __init__(self, config: Any, chan: socket.socket, slots: Any, index: int) -> None:
+        super().__init__(config)
+        self._chan = chan
+        self._slots = slots
+        self._index = index
+        self._protocol: Any = None
+        self._adopting = 0  # received, connection_made not yet run
+        self._adoptions: set[asyncio.Task[None]] = set()
+        # uvicorn's set of open connections, counted into the shared array as it changes
+        self.server_state.connections = _CountingSet(self._count)
 
-        def __init__(self, config: Any, chan: socket.socket, slots: Any, index: int) -> None:
-            super().__init__(config)
-            self._chan = chan
-            self._slots = slots
-            self._index = index
-            self._protocol: Any = None
-            self._adopting = 0  # received, connection_made not yet run
-            # uvicorn's set of open connections, counted into the shared array as it changes
-            self.server_state.connections = _CountingSet(self._count)
+    async def startup(self, sockets: list[socket.socket] | None = None) -> None:
+        await self.lifespan.startup()
+        if self.lifespan.should_exit:
+            sys.exit(STARTUP_FAILURE)
+        config = self.config
 
-        async def startup(self, sockets: list[socket.socket] | None = None) -> None:
-            await self.lifespan.startup()
-            if self.lifespan.should_exit:
-                sys.exit(STARTUP_FAILURE)
-            config = self.config
+        def create_protocol(_loop: asyncio.AbstractEventLoop | None = None) -> Any:
+            return config.http_protocol_class(  # type: ignore[call-arg]
+                config=config, server_state=self.server_state,
+                app_state=self.lifespan.state, _loop=_loop,
+            )  # fmt: skip
 
-            def create_protocol(_loop: asyncio.AbstractEventLoop | None = None) -> Any:
-                return config.http_protocol_class(  # type: ignore[call-arg]
-                    config=config, server_state=self.server_state,
-                    app_state=self.lifespan.state, _loop=_loop,
-                )  # fmt: skip
+        self._protocol = create_protocol
+        self.servers = []
+        self._chan.setblocking(False)
+        asyncio.get_running_loop().add_reader(self._chan.fileno(), self._take)
+        self._report()
+        self.started = True
+        self._slots[3 * self._index + 2] = 1  # the acceptor may hand connections now
 
-            self._protocol = create_protocol
-            self.servers = []
-            self._chan.setblocking(False)
-            asyncio.get_running_loop().add_reader(self._chan.fileno(), self._take)
-            self._report()
-            self.started = True
-            self._slots[3 * self._index + 2] = 1  # the acceptor may hand connections now
+    def _count(self) -> None:
+        self._slots[3 * self._index] = len(self.server_state.connections) + self._adopting
 
-        def _count(self) -> None:
-            self._slots[3 * self._index] = len(self.server_state.connections) + self._adopting
+    def _report(self) -> None:
+        self._count()  # a safety net: every change is counted as it happens
+        if not self.should_exit:
+            asyncio.get_running_loop().call_later(REPORT_S, self._report)
 
-        def _report(self) -> None:
-            self._count()  # a safety net: every change is counted as it happens
-            if not self.should_exit:
-                asyncio.get_running_loop().call_later(REPORT_S, self._report)
-
-        def _take(self) -> None:
-            loop = asyncio.get_running_loop()
-            while True:
-                try:
-                    msg, fds, _, _ = socket.recv_fds(self._chan, 16, _MAX_FDS)
-                except (BlockingIOError, InterruptedError):
-                    return
-                except OSError:
-                    msg, fds = b"", []
-                if not msg and not fds:  # the acceptor is gone: shut down
-                    loop.remove_reader(self._chan.fileno())
-                    self.should_exit = True
-                    return
-                self._adopting += len(fds)
-                self._count()  # before "received": the acceptor never sees them in neither
-                self._slots[3 * self._index + 1] += len(fds)
-                for fd in fds:
-                    sock = socket.socket(fileno=fd)
-                    sock.setblocking(False)
-                    if sock.family in (socket.AF_INET, socket.AF_INET6):
-                        # as uvloop does for the sockets it accepts: replies go out at once
-                        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-                    loop.create_task(self._adopt(sock))
-
-        async def _adopt(self, sock: socket.socket) -> None:
-            loop = asyncio.get_running_loop()
+    def _take(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
             try:
-                await loop.connect_accepted_socket(self._protocol, sock, ssl=self.config.ssl)
-            except Exception as exc:  # a TLS handshake that failed, a reset: that one only
-                log.debug("connection not adopted: %s", exc)
-                sock.close()
-            finally:
-                self._adopting -= 1
-                self._count()
+                msg, fds, _, _ = socket.recv_fds(self._chan, 16, _MAX_FDS)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                msg, fds = b"", []
+            if not msg and not fds:  # the acceptor is gone: shut down
+                loop.remove_reader(self._chan.fileno())
+                self.should_exit = True
+                return
+            self._adopting += len(fds)
+            self._count()  # before "received": the acceptor counts them all the while
+            self._slots[3 * self._index + 1] += len(fds)
+            for fd in fds:
+                sock = socket.socket(fileno=fd)
+                sock.setblocking(False)
+                if sock.family in (socket.AF_INET, socket.AF_INET6):
+                    # as uvloop does for the sockets it accepts: replies go out at once
+                    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                task = loop.create_task(self._adopt(sock))
+                self._adoptions.add(task)  # held until done (the loop keeps weak references)
+                task.add_done_callback(self._adoptions.discard)
 
-    return HandoffServer
-
-
-def _HandoffServer(config: Any, chan: socket.socket, slots: Any, index: int) -> Any:  # noqa: N802
-    return _server_class()(config, chan, slots, index)
+    async def _adopt(self, sock: socket.socket) -> None:
+        loop = asyncio.get_running_loop()
+        try:
+            await loop.connect_accepted_socket(self._protocol, sock, ssl=self.config.ssl)
+        except Exception as exc:  # a TLS handshake that failed, a reset: that one only
+            log.debug("connection not adopted: %s", exc)
+            sock.close()
+        finally:
+            self._adopting -= 1
+            self._count()
