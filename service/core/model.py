@@ -26,6 +26,7 @@ from .annotations import IBUG68, IMM58
 from .candide import load_wfm
 from .face import AU, N_AU, SU, FaceGeometry
 from .features import FrameSpec, warm_up
+from .refine import LandmarkRefiner
 from .sdm import SdmOptions, SdmStage, fit_ridge, perturb_start, to_grey, train_cascade
 
 __all__ = [
@@ -141,7 +142,7 @@ class ActiveModel:
     paper: object | None = None
     heads: dict = field(default_factory=dict)
     skin: object | None = None
-    refiner: object | None = None
+    refiner: LandmarkRefiner | None = None
 
     @property
     def lgeom(self) -> FaceGeometry:
@@ -671,8 +672,6 @@ def load_model(path: Path, *, with_skin: bool = True, accept_older: bool = False
              for n in header.get("heads", [])}
     refiner = None
     if "refine_w" in a:
-        from .refine import LandmarkRefiner
-
         refiner = LandmarkRefiner(a["refine_mu"], a["refine_w"], a["refine_b"],
                                   header["refine_alpha"])
     warm_up()  # compile (or load the cached) feature kernels now, not on the first frame
