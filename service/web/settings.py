@@ -190,7 +190,7 @@ class WebSettings:
             if getattr(self, name) <= 0:
                 raise ValueError(f"FACETRACK_{name.upper()} must be positive")
         if self.compute not in ("thread", "process", "inline"):
-            raise ValueError("FACETRACK_COMPUTE must be 'thread' or 'process'")
+            raise ValueError("FACETRACK_COMPUTE must be 'process', 'inline' or 'thread'")
         if self.max_fps < 0:
             raise ValueError("FACETRACK_MAX_FPS must be 0 (unlimited) or positive")
         for origin in self.allowed_origins:
