@@ -108,13 +108,15 @@ class _Gate:
         self.n_open -= 1
 
 
-def _process_host(settings: WebSettings, n_compute: int) -> ProcessHost:
+def _process_host(settings: WebSettings, n_compute: int, inline_model: Any = None
+                  ) -> ProcessHost:
     return ProcessHost(
         settings.model_path,
         n_compute,
         n_detect=settings.detect_processes,
         detect_nice=settings.detect_nice,
         heavy_pixels=settings.heavy_pixels,
+        inline_model=inline_model,
     )
 
 
@@ -148,11 +150,7 @@ def create_app(settings: WebSettings | None = None, *, model: Any = None) -> Fas
             loaded = model
             if loaded is None:
                 loaded = await loop.run_in_executor(pool, load_service_model, settings)
-            host = ProcessHost(
-                settings.model_path, 1, n_detect=settings.detect_processes,
-                detect_nice=settings.detect_nice, heavy_pixels=settings.heavy_pixels,
-                inline_model=loaded,
-            )
+            host = _process_host(settings, 1, inline_model=loaded)
             await host.start()
         elif settings.compute == "process":
             # The compute processes load the model themselves (they never build it); this
