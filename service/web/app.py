@@ -618,8 +618,7 @@ class _Connection:
             if self.pending_reset:
                 flags |= FrameFlag.RESET
                 self.pending_reset = False
-            frame = Frame(seq, flags, ts, bytes(payload), t_recv, width * height,
-                          checked=(width, height))
+            frame = Frame(seq, flags, ts, bytes(payload), t_recv, checked=(width, height))
             if hello.mode is Mode.LOSSLESS:
                 await self._put(frame, worker)
             else:

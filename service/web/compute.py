@@ -83,11 +83,15 @@ class Frame:
     timestamp_ms: int
     payload: bytes
     t_recv: float
-    n_pixels: int = 0  # width x height from the image header (0: not known)
-    snapshot: bool = False  # return the projected mesh points too (a room's snapshot)
     # (width, height) when the receiver already ran check_payload on this payload with the
     # session's spec: the decode skips the header walk (None: it checks)
     checked: tuple[int, int] | None = None
+    snapshot: bool = False  # return the projected mesh points too (a room's snapshot)
+
+    @property
+    def n_pixels(self) -> int:
+        """Width x height from the image header (0: not known)."""
+        return self.checked[0] * self.checked[1] if self.checked is not None else 0
 
 
 @dataclass(frozen=True)
