@@ -429,7 +429,11 @@ _REFINE_SAMPLES = 14000
 
 
 def _readout(head, geom, theta, frame, spec, refiner=None):
-    """iBUG-68 read-out (crop pixels) of ``theta`` and, with a refiner, its corrections."""
+    """iBUG-68 read-out (crop pixels) of ``theta``; refined, with a refiner.
+
+    Returns the points and, with a refiner, the lengths of its corrections (frame pixels;
+    None without one).
+    """
     p = head.points(geom, theta)
     if refiner is None:
         return p, None
@@ -478,8 +482,9 @@ def _train_quality_markup(greys, crops, geom, spec, landmarks, stages, x_final, 
     rows, ys, val = [], [], []
     for j in pos:
         c = crops[samples["img"][j]]
-        p, df = _readout(head, geom, samples["theta"][j], samples["frames"][j], spec, refiner)
-        rows.append(np.concatenate([x_final[j], np.linalg.norm(df, axis=1)]))
+        p, lengths = _readout(head, geom, samples["theta"][j], samples["frames"][j], spec,
+                              refiner)
+        rows.append(np.concatenate([x_final[j], lengths]))
         ys.append(_markup_error(p, c))
         val.append(bool(samples["is_val"][j]))
     n_pos = len(rows)
@@ -494,8 +499,8 @@ def _train_quality_markup(greys, crops, geom, spec, landmarks, stages, x_final, 
         th[4] += np.sin(ang) * dist
         th[5] *= float(np.exp(rng.choice([-1, 1]) * rng.uniform(0.35, 0.7)))
         th_end, phi, frame = run_cascade(greys[i], lgeom, spec, stages, th, return_frame=True)
-        p, df = _readout(head, geom, th_end, frame, spec, refiner)
-        rows.append(np.concatenate([phi, np.linalg.norm(df, axis=1)]))
+        p, lengths = _readout(head, geom, th_end, frame, spec, refiner)
+        rows.append(np.concatenate([phi, lengths]))
         ys.append(_markup_error(p, crops[i]))
         val.append(crops[i].person in val_persons)
     x = np.stack(rows).astype(np.float32)

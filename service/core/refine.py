@@ -21,7 +21,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from .face import read_out
-from .features import FrameSpec, _sample, sample_descriptors
+from .features import FrameSpec, _sample
 
 __all__ = ["LandmarkRefiner", "refine_tail", "train_refiner"]
 
@@ -42,19 +42,21 @@ class LandmarkRefiner:
 
     def frame_delta(self, desc: NDArray[np.float32]) -> NDArray[np.float32]:
         """Corrections ``(P, 2)`` (frame pixels) for descriptors ``(P, D)``."""
-        # a batched (1, D) @ (D, 2) product per point: BLAS, unlike einsum
-        return np.matmul(desc[:, None, :], self.weights)[:, 0, :] + self.offset
+        return _products(np.ascontiguousarray(desc, dtype=np.float32), self.weights, self.offset)
 
     def refine(self, maps: NDArray, spec: FrameSpec, affine: NDArray[np.float64],
                points: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float32]]:
-        """The image points ``(P, 2)`` refined on ``maps``; also the frame corrections."""
-        lin = affine[:, :2]
-        pf = points @ lin.T + affine[:, 2]
-        df = self.frame_delta(sample_descriptors(maps, spec, pf))
-        a, b, c, d = float(lin[0, 0]), float(lin[0, 1]), float(lin[1, 0]), float(lin[1, 1])
-        det = a * d - b * c
-        inv_t = np.array([[d, -c], [-b, a]]) / det  # (lin^-1)^T of the 2x2 linear part
-        return points + df.astype(np.float64) @ inv_t, df
+        """The image points ``(P, 2)`` refined on ``maps``; also the corrections' lengths.
+
+        ``maps`` and ``affine`` are the face frame's (image -> frame); the lengths ``(P,)``
+        are those of the frame-pixel corrections (the fit-quality estimate's extra inputs).
+        One compiled call (:func:`_refine_kernel`), in training and per frame alike.
+        """
+        m = maps if maps.dtype == np.float32 else maps.astype(np.float32)
+        return _refine_kernel(np.ascontiguousarray(m), affine,
+                              np.ascontiguousarray(points, dtype=np.float64),
+                              spec.cell_offsets_first, spec.cell, spec.grid,
+                              np.float32(spec.clip), self.weights, self.offset)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})
@@ -108,15 +110,11 @@ def refine_tail(refiner: LandmarkRefiner, maps: NDArray, spec: FrameSpec,
 
     Returns the vertices ``(N, 3)``, their projection ``(N, 2)``, the markup head's read-out
     ``(P, 2)`` (as :func:`read_out`), the refined points ``(P, 2)`` and the corrections'
-    lengths ``(P,)`` in frame pixels (as :meth:`LandmarkRefiner.refine`, whose ``df`` they
-    are the norms of).
+    lengths ``(P,)`` in frame pixels (:meth:`LandmarkRefiner.refine`).
     """
     verts, pts, lms0 = read_out(theta, geom._flat_mean, geom._flat_basis,  # type: ignore
                                 head.anchors, head.offsets)  # type: ignore[attr-defined]
-    m = maps if maps.dtype == np.float32 else maps.astype(np.float32)
-    lms, lengths = _refine_kernel(np.ascontiguousarray(m), affine, lms0,
-                                  spec.cell_offsets_first, spec.cell, spec.grid,
-                                  np.float32(spec.clip), refiner.weights, refiner.offset)
+    lms, lengths = refiner.refine(maps, spec, affine, lms0)
     return verts, pts, lms0, lms, lengths
 
 
