@@ -118,6 +118,22 @@ def project_points(v: NDArray[np.float64], pose: NDArray[np.float64]) -> NDArray
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def projection_rows(rx, ry, rz, s):  # noqa: D417
+    """Rows 0 and 1 of ``Rz Ry Rx``, scaled by ``s`` and row 1 negated (image y points down).
+
+    The weak-perspective projection of the compiled paths: image point ``(x, y)`` of model
+    point ``v`` is ``(a00 v0 + a01 v1 + a02 v2 + tx, a10 v0 + a11 v1 + a12 v2 + ty)``.
+    Returns ``(a00, a01, a02, a10, a11, a12)``.
+    """
+    cx, sx = math.cos(rx), math.sin(rx)
+    cy, sy = math.cos(ry), math.sin(ry)
+    cz, sz = math.cos(rz), math.sin(rz)
+    a00, a01, a02 = cz * cy * s, (cz * sy * sx - sz * cx) * s, (cz * sy * cx + sz * sx) * s
+    a10, a11, a12 = sz * cy * -s, (sz * sy * sx + cz * cx) * -s, (sz * sy * cx - cz * sx) * -s
+    return a00, a01, a02, a10, a11, a12
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def read_out(th, flat_mean, flat_basis, anchors, offsets):  # noqa: D417
     """Vertices ``(N, 3)``, their projection ``(N, 2)`` and the markup head's points ``(P, 2)``.
 
@@ -125,13 +141,8 @@ def read_out(th, flat_mean, flat_basis, anchors, offsets):  # noqa: D417
     ``MarkupHead.points`` (anchor vertex plus offset), in one call.
     """
     verts = (flat_mean + np.dot(flat_basis, th[N_POSE:])).reshape(-1, 3)
-    rx, ry, rz, tx, ty, s = th[0], th[1], th[2], th[3], th[4], th[5]
-    cx, sx = math.cos(rx), math.sin(rx)
-    cy, sy = math.cos(ry), math.sin(ry)
-    cz, sz = math.cos(rz), math.sin(rz)
-    # rows 0 and 1 of Rz Ry Rx, scaled (image y points down)
-    a00, a01, a02 = cz * cy * s, (cz * sy * sx - sz * cx) * s, (cz * sy * cx + sz * sx) * s
-    a10, a11, a12 = sz * cy * -s, (sz * sy * sx + cz * cx) * -s, (sz * sy * cx - cz * sx) * -s
+    tx, ty = th[3], th[4]
+    a00, a01, a02, a10, a11, a12 = projection_rows(th[0], th[1], th[2], th[5])
     n = verts.shape[0]
     pts = np.empty((n, 2))
     for i in range(n):
@@ -157,12 +168,7 @@ RIGID_LANDMARKS = np.array([36, 39, 42, 45, 27, 28, 29, 30], dtype=np.int64)
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _project_pose(p, model_pts, out):
-    cx, sx = math.cos(p[0]), math.sin(p[0])
-    cy, sy = math.cos(p[1]), math.sin(p[1])
-    cz, sz = math.cos(p[2]), math.sin(p[2])
-    s = p[5]
-    a00, a01, a02 = cz * cy * s, (cz * sy * sx - sz * cx) * s, (cz * sy * cx + sz * sx) * s
-    a10, a11, a12 = sz * cy * -s, (sz * sy * sx + cz * cx) * -s, (sz * sy * cx - cz * sx) * -s
+    a00, a01, a02, a10, a11, a12 = projection_rows(p[0], p[1], p[2], p[5])
     for i in range(model_pts.shape[0]):
         v0, v1, v2 = model_pts[i, 0], model_pts[i, 1], model_pts[i, 2]
         out[2 * i] = v0 * a00 + v1 * a01 + v2 * a02 + p[3]

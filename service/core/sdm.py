@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from .face import AU, N_POSE, SU, FaceGeometry
+from .face import AU, N_POSE, SU, FaceGeometry, projection_rows
 from .features import (
     FrameSpec,
     face_frame,
@@ -450,13 +450,8 @@ def _cascade(maps, aff, theta0, flat_mean, flat_basis, weights_t, offsets, first
     phi = desc.reshape(d)  # the same memory, one row per landmark
     for k in range(n_stages):
         # the K vertices: mean + basis @ (su, au), then weak perspective and the frame map
-        rx, ry, rz, tx, ty, sc = th[0], th[1], th[2], th[3], th[4], th[5]
-        cx, sx = math.cos(rx), math.sin(rx)
-        cy, sy = math.cos(ry), math.sin(ry)
-        cz, sz = math.cos(rz), math.sin(rz)
-        a00, a10, a20 = cz * cy * sc, (cz * sy * sx - sz * cx) * sc, (cz * sy * cx + sz * sx) * sc
-        a01, a11, a21 = sz * cy * -sc, (sz * sy * sx + cz * cx) * -sc, \
-            (sz * sy * cx - cz * sx) * -sc
+        tx, ty = th[3], th[4]
+        a00, a10, a20, a01, a11, a21 = projection_rows(th[0], th[1], th[2], th[5])
         v = flat_mean + np.dot(flat_basis, th[N_POSE:])  # the K vertices, as lgeom.project
         for p in range(n_pts):
             v0, v1, v2 = v[3 * p], v[3 * p + 1], v[3 * p + 2]
