@@ -412,11 +412,16 @@ def largest_gaps(times: list[list[float]], t_from: float, t_to: float) -> list[f
     return gaps
 
 
+def _workers(args: argparse.Namespace, compute: str) -> int:
+    """``--workers``, else 1 for the process host and 2 for the others (one per core here)."""
+    return args.workers or (1 if compute == "process" else 2)
+
+
 def fairness(args: argparse.Namespace, jpegs: list[bytes]) -> None:
     """The ``--join-every`` / ``--burst`` runs (see the module docstring)."""
     compute = args.compute[0]
-    workers = args.workers or (1 if compute == "process" else 2)
-    proc, port = start_server(workers, compute, args.detect_processes, args.server_cpus)
+    proc, port = start_server(_workers(args, compute), compute, args.detect_processes,
+                              args.server_cpus)
     url = f"ws://127.0.0.1:{port}/v1/track"
     try:
         for n in args.sessions:
@@ -510,7 +515,7 @@ def main() -> int:
             f"{late[0]:.2f} / {late[1]:.2f} / {late[2]:.2f} ms"
         )
     for compute in args.compute:
-        workers = args.workers or (1 if compute == "process" else 2)
+        workers = _workers(args, compute)
         proc, port = start_server(workers, compute, args.detect_processes, args.server_cpus)
         url = f"ws://127.0.0.1:{port}/v1/track"
         rows = []
