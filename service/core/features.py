@@ -56,6 +56,10 @@ __all__ = [
 ]
 
 
+# the face frame's geometry: IEEE arithmetic as written (no contraction), as numpy's
+_EXACT_GEOM = {"cache": True, "nogil": True}
+
+
 @dataclass(frozen=True)
 class FrameSpec:
     """Geometry of the normalised face frame and of the descriptors.
@@ -139,6 +143,8 @@ def face_frame(
     5-tap filters and the bilinear warp) is converted and reduced, cut on the square's own
     decimation grid: the frame is the one the whole square gives
     (:func:`face_frame_reference`, tested equal), at about half the work for upright faces.
+    The geometry (region, pyramid levels, both affine maps) is one compiled call
+    (:func:`_frame_geometry`).
 
     Parameters
     ----------
@@ -153,46 +159,7 @@ def face_frame(
     affine : ndarray of shape (2, 3), float64
         Image → frame map.
     """
-    _, _, rz, tx, ty, scale = pose
-    k = spec.ref_scale / scale
-    x0, y0, x1, y1 = _square(image.shape[:2], spec, tx, ty, k)
-    # pyramid levels as the whole square would get them
-    n, rh, rw = 0, y1 - y0, x1 - x0
-    while k * 2**n < 0.75 and min(rh, rw) >= 8:
-        rh, rw = (rh + 1) // 2, (rw + 1) // 2
-        n += 1
-    f = 0.5**n
-    # the frame's footprint in the square's level-n pixels: frame pixel q comes from image
-    # point (tx, ty) + R(-rz) (q - centre) / k; the bilinear warp reads floor(u) ..
-    # floor(u) + 1 (one more for its fixed-point rounding), a level's pixel i reads pixels
-    # 2i - 2 .. 2i + 2 of the level below
-    c, sn = math.cos(rz) / k, math.sin(rz) / k
-    cx, cy = spec.size / 2.0, spec.size / 2.0 + spec.centre_y * spec.ref_scale
-    s1 = spec.size - 1.0
-    us, vs = [], []
-    for qx, qy in ((-cx, -cy), (s1 - cx, -cy), (-cx, s1 - cy), (s1 - cx, s1 - cy)):
-        us.append(c * qx + sn * qy)
-        vs.append(-sn * qx + c * qy)
-    lo_x = math.floor((min(us) + tx - x0) * f) - 2
-    lo_y = math.floor((min(vs) + ty - y0) * f) - 2
-    hi_x = math.floor((max(us) + tx - x0) * f) + 3
-    hi_y = math.floor((max(vs) + ty - y0) * f) + 3
-    for _ in range(n):
-        lo_x, lo_y, hi_x, hi_y = 2 * lo_x - 2, 2 * lo_y - 2, 2 * hi_x + 2, 2 * hi_y + 2
-    step = 1 << n  # keep the square's decimation phase
-    cx0 = x0 + max(0, lo_x // step * step)
-    cy0 = y0 + max(0, lo_y // step * step)
-    cx1, cy1 = min(x1, x0 + hi_x + 1), min(y1, y0 + hi_y + 1)
-    if cx1 - cx0 >= 2 and cy1 - cy0 >= 2:
-        x0, y0, x1, y1 = cx0, cy0, cx1, cy1
-    roi = image[y0:y1, x0:x1]
-    if roi.ndim == 3:
-        roi = cv2.cvtColor(roi, cv2.COLOR_BGR2GRAY)
-    # roi pixel (u, v) = image (x0 + u, y0 + v); pyrDown's output pixel i is centred on input
-    # pixel 2 i, so after n levels u' = u / 2^n
-    for _ in range(n):
-        roi = cv2.pyrDown(roi)
-    return _warp_region(roi, spec, rz, k, f, (tx, ty), (x0, y0))
+    return face_frame_scaled(image, spec, pose, 1)
 
 
 def face_frame_scaled(
@@ -205,17 +172,111 @@ def face_frame_scaled(
     into the reduced image, cut there (one ``pyrDown`` level fewer per halving), and the
     returned affine maps full-frame pixels to the face frame as :func:`face_frame`'s does.
     """
-    if image_scale == 1:
-        return face_frame(image, spec, pose)
-    s = float(image_scale)
-    c = (s - 1.0) / 2.0
-    rx, ry, rz, tx, ty, scale = pose
-    red = np.array([rx, ry, rz, (tx - c) / s, (ty - c) / s, scale / s])
-    frame, a_red = face_frame(image, spec, red)
+    h, w = image.shape[:2]
+    box, a_roi, a_full = _frame_geometry(
+        h, w, spec.size, spec.ref_scale, spec.centre_y, float(pose[2]), float(pose[3]),
+        float(pose[4]), float(pose[5]), float(image_scale))
+    x0, y0, x1, y1, n = box
+    roi = image[y0:y1, x0:x1]
+    if roi.ndim == 3:
+        roi = cv2.cvtColor(roi, cv2.COLOR_BGR2GRAY)
+    # roi pixel (u, v) = image (x0 + u, y0 + v); pyrDown's output pixel i is centred on input
+    # pixel 2 i, so after n levels u' = u / 2^n
+    for _ in range(n):
+        roi = cv2.pyrDown(roi)
+    frame = cv2.warpAffine(roi, a_roi, (spec.size, spec.size), flags=cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)
+    return frame.astype(np.float32), a_full
+
+
+@njit(**_EXACT_GEOM)
+def _frame_geometry(h, w, size, ref_scale, centre_y, rz, tx, ty, scale, s):
+    """Where :func:`face_frame_scaled` cuts, and its maps: one compiled call per frame.
+
+    The pose ``(rz, tx, ty, scale)`` is in full-frame pixels, the image decoded at ``1 / s``.
+    Returns ``(x0, y0, x1, y1, n)`` (the region of the reduced image and its ``pyrDown``
+    levels), the region -> frame affine and the full frame -> frame affine.
+    """
+    c0 = (s - 1.0) / 2.0
+    rtx, rty, rscale = (tx - c0) / s, (ty - c0) / s, scale / s
+    k = ref_scale / rscale
+    x0, y0, x1, y1 = _square_box(h, w, size, rtx, rty, k)
+    # pyramid levels as the whole square would get them
+    n, rh, rw = 0, y1 - y0, x1 - x0
+    while k * 2.0**n < 0.75 and min(rh, rw) >= 8:
+        rh, rw = (rh + 1) // 2, (rw + 1) // 2
+        n += 1
+    f = 0.5**n
+    # the frame's footprint in the square's level-n pixels: frame pixel q comes from image
+    # point (tx, ty) + R(-rz) (q - centre) / k; the bilinear warp reads floor(u) ..
+    # floor(u) + 1 (one more for its fixed-point rounding), a level's pixel i reads pixels
+    # 2i - 2 .. 2i + 2 of the level below
+    c, sn = math.cos(rz) / k, math.sin(rz) / k
+    cx, cy = size / 2.0, size / 2.0 + centre_y * ref_scale
+    s1 = size - 1.0
+    umin, umax, vmin, vmax = np.inf, -np.inf, np.inf, -np.inf
+    for corner in range(4):
+        qx = (s1 if corner & 1 else 0.0) - cx
+        qy = (s1 if corner & 2 else 0.0) - cy
+        u = c * qx + sn * qy
+        v = -sn * qx + c * qy
+        umin, umax, vmin, vmax = min(umin, u), max(umax, u), min(vmin, v), max(vmax, v)
+    lo_x = math.floor((umin + rtx - x0) * f) - 2
+    lo_y = math.floor((vmin + rty - y0) * f) - 2
+    hi_x = math.floor((umax + rtx - x0) * f) + 3
+    hi_y = math.floor((vmax + rty - y0) * f) + 3
+    for _ in range(n):
+        lo_x, lo_y, hi_x, hi_y = 2 * lo_x - 2, 2 * lo_y - 2, 2 * hi_x + 2, 2 * hi_y + 2
+    step = 1 << n  # keep the square's decimation phase
+    cx0 = x0 + max(0, lo_x // step * step)
+    cy0 = y0 + max(0, lo_y // step * step)
+    cx1, cy1 = min(x1, x0 + hi_x + 1), min(y1, y0 + hi_y + 1)
+    if cx1 - cx0 >= 2 and cy1 - cy0 >= 2:
+        x0, y0, x1, y1 = cx0, cy0, cx1, cy1
+    a_roi, a_red = _warp_maps(size, ref_scale, centre_y, rz, k, f, rtx, rty, x0, y0)
     a_full = np.empty((2, 3))
-    a_full[:, :2] = a_red[:, :2] / s
-    a_full[:, 2] = a_red[:, 2] - a_red[:, :2].sum(axis=1) * (c / s)
-    return frame, a_full
+    for i in range(2):  # reduced-image map -> full-frame map
+        a_full[i, 0] = a_red[i, 0] / s
+        a_full[i, 1] = a_red[i, 1] / s
+        a_full[i, 2] = a_red[i, 2] - (a_red[i, 0] + a_red[i, 1]) * (c0 / s)
+    return (x0, y0, x1, y1, n), a_roi, a_full
+
+
+@njit(**_EXACT_GEOM)
+def _square_box(h, w, size, tx, ty, k):
+    """The square region ``x0, y0, x1, y1`` around the face, clipped to an ``h x w`` image.
+
+    Half-width ``0.75 size / k + 2``; a border strip when the face is off the image.
+    """
+    half = 0.75 * size / k + 2.0
+    x0, x1 = int(max(0.0, tx - half)), int(min(float(w), tx + half + 1))
+    y0, y1 = int(max(0.0, ty - half)), int(min(float(h), ty + half + 1))
+    if x1 - x0 < 2 or y1 - y0 < 2:  # the face is off the image: use a border strip
+        x0, x1 = max(0, min(x0, w - 2)), max(2, min(x1, w))
+        y0, y1 = max(0, min(y0, h - 2)), max(2, min(y1, h))
+    return x0, y0, x1, y1
+
+
+@njit(**_EXACT_GEOM)
+def _warp_maps(size, ref_scale, centre_y, rz, k, f, tx, ty, ox, oy):
+    """Region -> frame and image -> frame affines of a region reduced by ``f`` at ``(ox, oy)``.
+
+    image -> roi (reduced): p' = f (p - o);  frame = (lin / f) p' + c - lin t
+    """
+    c, sn = math.cos(rz) * k, math.sin(rz) * k
+    lin00, lin01, lin10, lin11 = c, -sn, sn, c
+    cx, cy = size / 2.0, size / 2.0 + centre_y * ref_scale
+    a_roi = np.empty((2, 3))
+    a_full = np.empty((2, 3))
+    a_roi[0, 0], a_roi[0, 1] = lin00 / f, lin01 / f
+    a_roi[1, 0], a_roi[1, 1] = lin10 / f, lin11 / f
+    dx, dy = tx - ox, ty - oy
+    a_roi[0, 2] = cx - (lin00 * dx + lin01 * dy)
+    a_roi[1, 2] = cy - (lin10 * dx + lin11 * dy)
+    a_full[0, 0], a_full[0, 1], a_full[1, 0], a_full[1, 1] = lin00, lin01, lin10, lin11
+    a_full[0, 2] = cx - (lin00 * tx + lin01 * ty)
+    a_full[1, 2] = cy - (lin10 * tx + lin11 * ty)
+    return a_roi, a_full
 
 
 def face_frame_reference(
@@ -243,18 +304,8 @@ def face_frame_reference(
 
 def _square(shape: tuple[int, ...], spec: FrameSpec, tx: float, ty: float, k: float
             ) -> tuple[int, int, int, int]:
-    """The square region ``x0, y0, x1, y1`` around the face, clipped to an image of ``shape``.
-
-    Half-width ``0.75 size / k + 2``; a border strip when the face is off the image.
-    """
-    h, w = shape[:2]
-    half = 0.75 * spec.size / k + 2.0
-    x0, x1 = int(max(0, tx - half)), int(min(w, tx + half + 1))
-    y0, y1 = int(max(0, ty - half)), int(min(h, ty + half + 1))
-    if x1 - x0 < 2 or y1 - y0 < 2:  # the face is off the image: use a border strip
-        x0, x1 = max(0, min(x0, w - 2)), max(2, min(x1, w))
-        y0, y1 = max(0, min(y0, h - 2)), max(2, min(y1, h))
-    return x0, y0, x1, y1
+    """The square region ``x0, y0, x1, y1`` around the face, clipped to an image of ``shape``."""
+    return _square_box(shape[0], shape[1], spec.size, float(tx), float(ty), float(k))
 
 
 def _warp_region(
@@ -265,17 +316,11 @@ def _warp_region(
 
     Returns the frame and the full-image affine (image -> frame).
     """
-    # image -> roi (reduced): p' = f (p - o);  frame = (lin / f) p' + c - lin t
-    lin = _frame_linear(spec, rz, k)
-    centre = np.array([spec.size / 2.0, spec.size / 2.0 + spec.centre_y * spec.ref_scale])
-    a_roi = np.empty((2, 3))
-    a_roi[:, :2] = lin / f
-    a_roi[:, 2] = centre - lin @ (np.array(t) - np.array(origin, dtype=np.float64))
+    a_roi, a_full = _warp_maps(spec.size, spec.ref_scale, spec.centre_y, float(rz), float(k),
+                               float(f), float(t[0]), float(t[1]), int(origin[0]),
+                               int(origin[1]))
     frame = cv2.warpAffine(roi, a_roi, (spec.size, spec.size), flags=cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_REPLICATE)
-    a_full = np.empty((2, 3))
-    a_full[:, :2] = lin
-    a_full[:, 2] = centre - lin @ np.array(t)
     return frame.astype(np.float32), a_full
 
 
