@@ -635,8 +635,9 @@ def warm_up(spec: FrameSpec | None = None) -> None:
     th = np.zeros(n_par)
     th[5] = 50.0
     sdm._cascade(maps, np.eye(2, 3), th, ro(np.zeros(3 * k)), ro(np.zeros((3 * k, n_par - 6))),
-                 ro(np.zeros((1, n_par, k * spec.desc_len), np.float32)),
-                 ro(np.zeros((1, n_par), np.float32)), spec.cell_offsets_first, spec.cell,
+                 ro(np.zeros((1, n_par, k * spec.desc_len), np.int16)),
+                 ro(np.zeros((1, n_par), np.float32)), ro(np.zeros((1, n_par), np.float32)),
+                 spec.cell_offsets_first, spec.cell,
                  spec.grid, np.float32(spec.clip), 0, 0)
     face.read_out(th, ro(np.zeros(3 * k)), ro(np.zeros((3 * k, n_par - 6))),
                   ro(np.zeros(1, np.int64)), ro(np.zeros((1, 3))))

@@ -380,7 +380,8 @@ def run_cascade(
     st = _stacked(stages)
     th, phi = _cascade(maps, aff, np.ascontiguousarray(theta0, dtype=np.float64),
                        lgeom._flat_mean, lgeom._flat_basis,  # type: ignore[attr-defined]
-                       st.weights_t, st.offsets, spec.cell_offsets_first, spec.cell, spec.grid,
+                       st.weights_q, st.weights_scale, st.offsets, spec.cell_offsets_first,
+                       spec.cell, spec.grid,
                        np.float32(spec.clip), *((SU.start, SU.stop) if fixed_su else (0, 0)))
     if return_frame:
         return th, phi, (maps, aff)
@@ -418,6 +419,23 @@ class _Stacked:
     ids: tuple[int, ...]
     weights_t: NDArray[np.float32]  # (n_stages, P, D): each stage's weights_t
     offsets: NDArray[np.float32]  # (n_stages, P)
+    weights_q: NDArray[np.int16]  # (n_stages, P, D): weights_t / weights_scale, rounded
+    weights_scale: NDArray[np.float32]  # (n_stages, P): each row's largest |weight| / 32767
+
+
+def quantise_rows(w: NDArray[np.float32]) -> tuple[NDArray[np.int16], NDArray[np.float32]]:
+    """Rows of ``w`` as int16 times a float32 scale per row (largest magnitude -> 32767).
+
+    A stage's weights are 27 x 5,120 float32 (553 kB, 2.2 MB for the cascade): more than a
+    core's L2 cache, so every frame streams them from L3, and the product is bound by that.
+    At int16 they take half the bytes; a row's rounding error is at most 1/65,534 of its
+    largest weight (the updates move by ~1e-5 of their size; tested against the float
+    reference).
+    """
+    scale = (np.abs(w).max(axis=-1) / 32767.0).astype(np.float32)
+    safe = np.where(scale > 0, scale, np.float32(1.0))
+    q = np.round(w / safe[..., None]).astype(np.int16)
+    return q, scale
 
 
 def _stacked(stages: Sequence[SdmStage]) -> _Stacked:
@@ -428,21 +446,22 @@ def _stacked(stages: Sequence[SdmStage]) -> _Stacked:
     ids = tuple(id(s) for s in stages)
     got = stages[0].__dict__.get("_stacked")
     if got is None or got.ids != ids:
-        got = _Stacked(ids, np.ascontiguousarray(np.stack([s.weights_t for s in stages]),
-                                                 dtype=np.float32),
-                       np.ascontiguousarray(np.stack([s.offset for s in stages]),
-                                            dtype=np.float32))
-        for a in (got.weights_t, got.offsets):
+        w = np.ascontiguousarray(np.stack([s.weights_t for s in stages]), dtype=np.float32)
+        q, scale = quantise_rows(w)
+        got = _Stacked(ids, w, np.ascontiguousarray(np.stack([s.offset for s in stages]),
+                                                    dtype=np.float32),
+                       np.ascontiguousarray(q), np.ascontiguousarray(scale))
+        for a in (got.weights_t, got.offsets, got.weights_q, got.weights_scale):
             a.setflags(write=False)
         stages[0].__dict__["_stacked"] = got
     return got
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _cascade(maps, aff, theta0, flat_mean, flat_basis, weights_t, offsets, first_offset, cell,
-             grid, clip, frozen_lo, frozen_hi):
+def _cascade(maps, aff, theta0, flat_mean, flat_basis, weights_q, weights_scale, offsets,
+             first_offset, cell, grid, clip, frozen_lo, frozen_hi):
     """All stages from ``theta0`` on given maps; parameters ``frozen_lo:frozen_hi`` stay."""
-    n_stages, n_par, d = weights_t.shape
+    n_stages, n_par, d = weights_q.shape
     n_pts = flat_mean.shape[0] // 3
     desc_len = d // n_pts
     th = theta0.copy()
@@ -461,8 +480,9 @@ def _cascade(maps, aff, theta0, flat_mean, flat_basis, weights_t, offsets, first
             fy = ix * aff[1, 0] + iy * aff[1, 1] + aff[1, 2]
             interpolate_point(maps, fx, fy, first_offset, cell, grid, desc[p])
         normalise_rows(desc, clip)
-        # the update, as cascade_step: weights_t @ phi + offset in float32 (BLAS, as numpy)
-        n = (np.dot(weights_t[k], phi) + offsets[k]).astype(np.float64)
+        # the update, as cascade_step: weights_t @ phi + offset, from the int16 weights
+        n = np.empty(n_par)
+        _qdot(weights_q[k], weights_scale[k], offsets[k], phi, n)
         for r in range(frozen_lo, frozen_hi):
             n[r] = 0.0
         # apply_norm_delta
@@ -473,6 +493,36 @@ def _cascade(maps, aff, theta0, flat_mean, flat_basis, weights_t, offsets, first
         new[5] = s * math.exp(n[5])
         th = new
     return th, phi
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _qdot(q, scale, offset, phi, out):
+    """``out = (q @ phi) * scale + offset`` for int16 rows ``q`` (four rows per pass over phi).
+
+    ``fastmath``: the float32 sums are reassociated into vector lanes (as BLAS does).
+    """
+    n_rows, d = q.shape
+    r = 0
+    while r < n_rows:
+        m = min(4, n_rows - r)
+        a0 = np.float32(0.0)
+        a1 = np.float32(0.0)
+        a2 = np.float32(0.0)
+        a3 = np.float32(0.0)
+        q0 = q[r]
+        q1 = q[r + 1 if m > 1 else r]
+        q2 = q[r + 2 if m > 2 else r]
+        q3 = q[r + 3 if m > 3 else r]
+        for j in range(d):
+            p = phi[j]
+            a0 += np.float32(q0[j]) * p
+            a1 += np.float32(q1[j]) * p
+            a2 += np.float32(q2[j]) * p
+            a3 += np.float32(q3[j]) * p
+        acc = (a0, a1, a2, a3)
+        for i in range(m):
+            out[r + i] = np.float64(acc[i] * scale[r + i] + offset[r + i])
+        r += 4
 
 
 def to_grey(image: NDArray[np.uint8]) -> NDArray[np.uint8]:

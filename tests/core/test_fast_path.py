@@ -27,8 +27,12 @@ from service.core.video import read_frames
 
 SPEC = FrameSpec()
 #: Largest parameter difference between the compiled cascade and the stage-by-stage one
-#: (pixels, radians, model units): rounding of the float64 projection only.
-THETA_TOL = 1e-9
+#: (pixels, radians, model units): the compiled updates use the int16 weights
+#: (``sdm.quantise_rows``), within 1/65,534 of each row's largest weight; over four stages
+#: that moves the parameters by ~1e-4 px and ~1e-5 rad at most.
+THETA_TOL = 1e-3
+#: ... and the last stage's features (unit-normalised), read where those parameters put them.
+PHI_TOL = 1e-4
 
 
 @pytest.fixture(scope="module")
@@ -99,6 +103,7 @@ def test_descriptors_are_finite_and_normalised_at_the_border():
 def test_compiled_cascade_equals_the_stage_by_stage_reference(model, clip_frames):
     tr = Tracker(model)
     checked = 0
+    worst = 0.0
     for k, img in enumerate(clip_frames[:25]):
         prev = None if tr._theta is None else tr._theta.copy()
         tr.track(img, k * 40)
@@ -114,11 +119,29 @@ def test_compiled_cascade_equals_the_stage_by_stage_reference(model, clip_frames
             b, phi_b = run_cascade_reference(grey, model.lgeom, model.spec, model.stages, th0,
                                              fixed_su=fixed)
             np.testing.assert_allclose(a, b, rtol=0, atol=THETA_TOL)
-            np.testing.assert_allclose(phi_a, phi_b, rtol=0, atol=1e-6)
+            np.testing.assert_allclose(phi_a, phi_b, rtol=0, atol=PHI_TOL)
+            worst = max(worst, float(np.abs(a - b).max()))
             if fixed:
                 np.testing.assert_array_equal(a[SU], th0[SU])
             checked += 1
     assert checked >= 40
+    assert worst > 0.0  # the compiled path really runs the quantised weights
+
+
+def test_quantised_rows_round_trip():
+    from service.core.sdm import quantise_rows
+
+    rng = np.random.default_rng(3)
+    w = (rng.standard_normal((3, 27, 640)) * rng.uniform(1e-4, 1.0, (3, 27, 1))).astype(
+        np.float32)
+    w[1, 4] = 0.0  # an all-zero row stays zero
+    q, scale = quantise_rows(w)
+    assert q.dtype == np.int16 and scale.shape == (3, 27)
+    assert np.abs(q).max() == 32767
+    back = q.astype(np.float64) * scale[..., None]
+    bound = np.abs(w).max(axis=-1, keepdims=True) / 65534.0 * 1.01  # float32 rounding
+    assert np.all(np.abs(back - w) <= bound)
+    assert np.all(back[1, 4] == 0.0)
 
 
 def test_result_read_out_equals_the_geometry_and_markup_head(model, clip_frames):
