@@ -102,7 +102,20 @@ def summarise(res: np.ndarray, est: np.ndarray | None = None) -> dict:
     return out
 
 
-def eval_stills(models: dict, anns, peer, limit: int | None) -> dict:
+#: The held-out sets reported by :func:`eval_stills` (name -> sources).
+HELDOUT_GROUPS = {"300-W test (indoor+outdoor)": ("300w_indoor", "300w_outdoor"),
+                  "LFPW test": ("lfpw_test",),
+                  "all held-out": ("300w_indoor", "300w_outdoor", "lfpw_test")}
+
+
+def eval_stills(models: dict, anns, peer, limit: int | None,
+                groups: dict[str, tuple[str, ...]] | None = None) -> dict:
+    """Every model and dlib on the stills ``anns`` (68-point markup), from the same boxes.
+
+    Returns per group of sources (``groups``, default :data:`HELDOUT_GROUPS`) the metrics of
+    :func:`summarise` per method, and the raw residuals under ``"residuals"`` (method ->
+    list of (68, 2) or NaN rows, in the order of ``"sources"``) for pooling across runs.
+    """
     per: dict[str, list] = {k: [] for k in [*models, "dlib_haar", "dlib_hog"]}
     est: dict[str, list] = {k: [] for k in models}
     acc: dict[str, list] = {k: [] for k in models}
@@ -156,11 +169,11 @@ def eval_stills(models: dict, anns, peer, limit: int | None) -> dict:
         if (k + 1) % 100 == 0:
             log(f"stills {k + 1}/{len(sel)}")
     src = np.array(src)
-    out: dict = {"detector_misses": n_miss, "sets": {}}
-    groups = {"300-W test (indoor+outdoor)": ("300w_indoor", "300w_outdoor"),
-              "LFPW test": ("lfpw_test",), "all held-out": ("300w_indoor", "300w_outdoor",
-                                                           "lfpw_test")}
-    for g, srcs in groups.items():
+    out: dict = {"detector_misses": n_miss, "sets": {}, "sources": src.tolist(),
+                 "residuals": {k: np.stack(v).tolist() for k, v in per.items()},
+                 "estimates": {k: list(map(float, v)) for k, v in est.items()},
+                 "accepted": {k: list(map(bool, v)) for k, v in acc.items()}}
+    for g, srcs in (groups or HELDOUT_GROUPS).items():
         keep = np.isin(src, srcs)
         both = keep & np.all(np.isfinite(np.stack(per["dlib_hog"])), axis=(1, 2))
         rows = {}
@@ -176,12 +189,13 @@ def eval_stills(models: dict, anns, peer, limit: int | None) -> dict:
     return out
 
 
-def eval_synth(models: dict, anns, peer, n_seq: int, n_frames: int, rng) -> dict:
+def eval_synth(models: dict, anns, peer, n_seq: int, n_frames: int, rng,
+               sources: tuple[str, ...] = ("300w_indoor", "300w_outdoor")) -> dict:
     from service.core.adaptations import fit_dataset
     from service.core.synth import synthetic_sequence
 
     data = settings.data_dir()
-    pool = [a for a in anns if a.source.startswith("300w")]
+    pool = [a for a in anns if a.source in sources]
     pick = rng.choice(len(pool), size=min(3 * n_seq, len(pool)), replace=False)
     accepted, _ = fit_dataset(data, data / "candide3" / "candide3.wfm", n_workers=1,
                               anns=[pool[i] for i in pick])
@@ -348,7 +362,7 @@ def tables(res: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", nargs="+", default=[f"current={settings.default_model_path()}"],
-                    help="name=path.npz[:norefine] ...")
+                    help="name=path.npz[:norefine][,nocal] ...")
     ap.add_argument("--limit", type=int, default=None, help="first N faces of each set")
     ap.add_argument("--n-synth", type=int, default=8)
     ap.add_argument("--n-frames", type=int, default=150)
@@ -365,8 +379,12 @@ def main(argv=None) -> int:
         name, path = spec.split("=", 1)
         path, _, flag = path.partition(":")
         m = load_model(Path(path), accept_older=True)
-        # norefine: the same model reporting the unrefined read-out (ablation)
-        models[name] = (m, TrackerOptions(refine_landmarks=flag != "norefine"))
+        # ablations of the same model: norefine reports the unrefined read-out, nocal never
+        # calibrates the person's shape units (they are fitted afresh on every frame)
+        flags = set(flag.split(",")) if flag else set()
+        models[name] = (m, TrackerOptions(refine_landmarks="norefine" not in flags,
+                                          calibration_frames=0 if "nocal" in flags else
+                                          TrackerOptions().calibration_frames))
     anns = list(iter_heldout(settings.data_dir()))
     log(f"{len(anns)} held-out faces; models {list(models)}")
     peer = Peer()
@@ -378,6 +396,8 @@ def main(argv=None) -> int:
         res["timing"] = timing(models)
     if "stills" in sections:
         res["stills"] = eval_stills(models, anns, peer, args.limit)
+        for k in ("residuals", "estimates", "accepted"):  # raw rows: for pooling, not kept
+            res["stills"].pop(k)
         log(f"stills done in {time.perf_counter() - t0:.0f} s")
     if args.n_synth and "synth" in sections:
         res["synth"] = eval_synth(models, anns, peer, args.n_synth, args.n_frames,

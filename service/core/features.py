@@ -173,9 +173,12 @@ def face_frame_scaled(
     returned affine maps full-frame pixels to the face frame as :func:`face_frame`'s does.
     """
     h, w = image.shape[:2]
-    box, a_roi, a_full = _frame_geometry(
-        h, w, spec.size, spec.ref_scale, spec.centre_y, float(pose[2]), float(pose[3]),
-        float(pose[4]), float(pose[5]), float(image_scale))
+    rz, tx, ty, scale = float(pose[2]), float(pose[3]), float(pose[4]), float(pose[5])
+    if not (abs(rz) < _POSE_LIMIT and abs(tx) < _POSE_LIMIT and abs(ty) < _POSE_LIMIT
+            and abs(scale) < _POSE_LIMIT):  # NaN fails these too
+        raise ValueError(f"face frame of a pose out of range: {np.asarray(pose)[2:6]}")
+    box, a_roi, a_full = _frame_geometry(h, w, spec.size, spec.ref_scale, spec.centre_y, rz,
+                                         tx, ty, scale, float(image_scale))
     x0, y0, x1, y1, n = box
     roi = image[y0:y1, x0:x1]
     if roi.ndim == 3:
@@ -187,6 +190,11 @@ def face_frame_scaled(
     frame = cv2.warpAffine(roi, a_roi, (spec.size, spec.size), flags=cv2.INTER_LINEAR,
                            borderMode=cv2.BORDER_REPLICATE)
     return frame.astype(np.float32), a_full
+
+
+#: Poses with a coordinate this large (or not finite) are refused: the compiled geometry
+#: converts pixel coordinates to 64-bit integers.
+_POSE_LIMIT = 1e12
 
 
 @njit(**_EXACT_GEOM)

@@ -224,3 +224,16 @@ def test_rigid_pitch_option_changes_only_the_reported_pitch(model, clip_frames):
     pa, pb = ra.pose.as_array(), rb.pose.as_array()
     np.testing.assert_array_equal(pa[1:], pb[1:])
     assert abs(pa[0] - pb[0]) < 0.35
+
+
+def test_face_frame_refuses_a_pose_out_of_range():
+    img = np.zeros((480, 640), np.uint8)
+    for bad in (np.nan, np.inf, 1e300):
+        for i in (2, 3, 4, 5):
+            pose = np.array([0.0, 0.0, 0.1, 320.0, 240.0, 120.0])
+            pose[i] = bad
+            with pytest.raises(ValueError, match="out of range"):
+                face_frame(img, SPEC, pose)
+    # far off the image but finite: a border strip, as before
+    frame, _ = face_frame(img, SPEC, np.array([0.0, 0.0, 0.0, 1e9, -1e9, 120.0]))
+    assert frame.shape == (SPEC.size, SPEC.size)
