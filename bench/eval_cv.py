@@ -124,7 +124,8 @@ def main(argv=None) -> int:
     args.out.write_text(json.dumps(res, indent=1))
     print(tables(res))
     for i, s in enumerate(synth):
-        print(f"\nfold {i + 1}:", tables({"synth": s}))
+        print(f"\nfold {i + 1}:", tables({"synth": s}).replace(
+            "held-out 300-W stills", "held-out stills of the fold's people"))
     return 0
 
 
