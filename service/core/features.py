@@ -18,6 +18,7 @@ import math
 import os
 import shutil
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -57,7 +58,7 @@ __all__ = [
 
 
 # the face frame's geometry: IEEE arithmetic as written (no contraction), as numpy's
-_EXACT_GEOM = {"cache": True, "nogil": True}
+_EXACT_GEOM: dict[str, Any] = {"cache": True, "nogil": True}
 
 
 @dataclass(frozen=True)
@@ -383,8 +384,9 @@ _DEG_TO_RAD = np.float32(np.pi / 180)
 
 # error_model="numpy": no zero-division branches, so the pixel loops vectorise. "contract"
 # (fused multiply-add) only where OpenCV's own SIMD code uses it; elsewhere IEEE as written.
-_FAST = {"cache": True, "nogil": True, "fastmath": {"contract"}, "error_model": "numpy"}
-_EXACT = {"cache": True, "nogil": True, "error_model": "numpy"}
+_FAST: dict[str, Any] = {"cache": True, "nogil": True, "fastmath": {"contract"},
+                         "error_model": "numpy"}
+_EXACT: dict[str, Any] = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 
 @njit(**_FAST)

@@ -491,14 +491,16 @@ class _Connection:
         except ValueError as exc:  # the tracker refused an option: the calibration
             field = "calibration" if hello.calibration is not None else "hello"
             await self._refuse(CloseCode.BAD_HELLO, f"bad hello: {field}: {exc}", "bad_hello")
+        session = self.session
+        assert session is not None  # opened, or _refuse raised
         header = b""
         if hello.resume is not None:
             r = hello.resume
             self.n_frames, self.n_dropped, self.last_seq = r.n_frames, r.n_dropped, r.last_seq
             # no header; the first chunk continues the client's file and its stream clock
-            await self.session.resume(r.fba_t0_ms, r.fba_next_pts_ms)
+            await session.resume(r.fba_t0_ms, r.fba_next_pts_ms)
         else:
-            header = await self.session.header()
+            header = await session.header()
         self.calibration = dict(hello.calibration) if hello.calibration else None
         fba = header if hello.outputs.fba else b""
         ready = Ready(
@@ -515,7 +517,7 @@ class _Connection:
         await self._send(ready.model_dump_json(), fba)
         if hello.room is not None:
             fps = max(1, round(hello.fps * 16)) / 16  # what the stream codes
-            info = PublisherInfo(hello.room, self.session_id, fps, await self.session.fapu())
+            info = PublisherInfo(hello.room, self.session_id, fps, await session.fapu())
             self.pub = self.rooms.publish(info)
             self.room_claim = None
             self.room_splice_first = hello.resume is not None

@@ -350,13 +350,13 @@ class RedisRelay:
                 for room, sid in list(self.owned.items()):
                     await self.redis.set(_channel(room) + ":owner", sid, px=self.ttl_ms)
                     await self.redis.pexpire(_channel(room) + ":info", self.ttl_ms)
-                for name, room in list(self.hub.rooms.items()):
-                    if room.local or room.publisher is None:
+                for name, hub_room in list(self.hub.rooms.items()):
+                    if hub_room.local or hub_room.publisher is None:
                         continue
                     owner = await self.redis.get(_channel(name) + ":owner")
-                    if owner is None or owner.decode() != room.publisher.session_id:
+                    if owner is None or owner.decode() != hub_room.publisher.session_id:
                         log.info("room %s: the remote publisher is gone", name)
-                        self.hub.remote_ended(name, room.publisher.session_id)
+                        self.hub.remote_ended(name, hub_room.publisher.session_id)
             except asyncio.CancelledError:
                 raise
             except Exception as exc:
