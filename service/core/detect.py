@@ -99,6 +99,12 @@ class DetectorOptions:
     cascade_min_weight : float
         Boxes whose final-stage level weight is below this are dropped (real faces score
         about 1-11; weak hits on smooth synthetic shapes score below 0).
+    cascade_contrast : str
+        How the cascade's grey image is normalised: ``"global"`` (``equalizeHist``, the
+        default) or ``"local"`` (CLAHE, 8x8 tiles, clip limit 2, instead): a face
+        much darker or brighter than the rest of the frame (a person in front of a window)
+        gets the contrast the cascade needs. The tracker's harder search uses it when the
+        global pass finds nothing.
     motion_threshold : float
         Grey-level change (after a 5x5 blur) that counts as motion.
     motion_memory_ms : int
@@ -129,6 +135,7 @@ class DetectorOptions:
     cascade_min_neighbors: int = 4
     cascade_min_size: int = 24
     cascade_min_weight: float = 1.0
+    cascade_contrast: str = "global"
     motion_threshold: float = 10.0
     motion_memory_ms: int = 1000
     min_motion_frac: float = 0.05
@@ -154,6 +161,9 @@ class DetectorOptions:
                 raise ValueError(f"{name} must be in [0, 1], got {v}")
         if self.full_cascade_every_ms < 0 or self.roi_scale < 1.0 or self.roi_side < 48:
             raise ValueError("full_cascade_every_ms must be >= 0, roi_scale >= 1, roi_side >= 48")
+        if self.cascade_contrast not in ("global", "local"):
+            raise ValueError(f"cascade_contrast must be 'global' or 'local', "
+                             f"got {self.cascade_contrast!r}")
         if self.max_skin_blobs < 1 or self.cascade_min_neighbors < 0:
             raise ValueError("max_skin_blobs must be >= 1 and cascade_min_neighbors >= 0")
 
@@ -477,8 +487,12 @@ def detect_cascade(
 def _run_cascade(grey: NDArray, s: float, x0: float, y0: float,
                  opt: DetectorOptions) -> list[Box]:
     """Cascade on a grey image that is frame region ``(x0, y0, ...)`` scaled by ``s``."""
+    if opt.cascade_contrast == "local":
+        norm = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8)).apply(grey)
+    else:
+        norm = cv2.equalizeHist(grey)
     rects, _, weights = _cascade().detectMultiScale3(
-        cv2.equalizeHist(grey),
+        norm,
         scaleFactor=opt.cascade_scale_factor,
         minNeighbors=opt.cascade_min_neighbors,
         minSize=(opt.cascade_min_size, opt.cascade_min_size),

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -68,8 +68,9 @@ class TrackerOptions:
         A detection's fitted mesh must overlap its box by this IoU to be considered.
     rotated_search_every : int
         When the finder has nothing, every this many searches the cascade also looks at
-        the frame at full resolution (up to ``max_detect_side``), upright and rotated by
-        ±25° (small or tilted faces); 0 disables it.
+        the frame at full resolution (up to ``max_detect_side``), upright, upright with
+        local contrast normalisation (a face backlit by a window) and rotated by ±25°
+        (small or tilted faces); 0 disables it.
     max_detect_side : int
         That search runs on a copy reduced so its longer side is at most this many
         pixels, so its cost is bounded by this size however large the frame (a 3840x2160
@@ -511,11 +512,13 @@ class Tracker:
             from .detect import _scale_box as scale_box
 
             # the finder's cascade works on a reduced frame; look harder: full resolution
-            # (bounded by max_detect_side), upright and tilted
+            # (bounded by max_detect_side), upright, with local contrast (a backlit face), and
+            # tilted
             grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
             small, k = downscale(grey, self.options.max_detect_side)
             fine = DetectorOptions(cascade_max_side=max(48, *small.shape[:2]))
-            found = (detect_cascade(small, fine)
+            local = replace(fine, cascade_contrast="local")
+            found = (detect_cascade(small, fine) or detect_cascade(small, local)
                      or detect_cascade_rotated(small, options=fine))[: self.options.max_candidates]
             boxes = [scale_box(b, k) for b in found]
         cands = [] if current is None else [current]

@@ -298,3 +298,11 @@ def test_finder_between_full_passes_agrees_with_full_cascade() -> None:
         cands = finder.candidates(frame, 40 * i)
         full = detect.detect_cascade(frame)
         assert cands and full and detect.box_iou(cands[0], full[0]) >= 0.5, i
+
+
+def test_cascade_contrast_option_is_validated():
+    from service.core.detect import DetectorOptions
+
+    assert DetectorOptions(cascade_contrast="local").cascade_contrast == "local"
+    with pytest.raises(ValueError, match="cascade_contrast"):
+        DetectorOptions(cascade_contrast="clahe")

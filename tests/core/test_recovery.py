@@ -97,3 +97,35 @@ def test_grey_frames_while_tracking_follow_the_face_like_colour(model, frames):
     j = len(gap) - gap[::-1].index(True)  # first frame after the gap
     assert states[j - 1] in (TrackStatus.LOST, TrackStatus.RECOVERING)
     assert TrackStatus.TRACKING in states[j : j + REACQUIRE_FRAMES + 1]
+
+
+def test_a_backlit_face_is_found_by_the_local_contrast_search(model, data_dir):
+    """A held-out 300-W face in front of a bright wall: too dark for the global pass.
+
+    The person (``indoor_018``, placed in a 640x480 frame as the synthetic sequences do)
+    is found by no detector pass that normalises the whole frame at once; the tracker's
+    harder search with local contrast (CLAHE) finds and fits her on the first frame.
+    """
+    from dataclasses import replace
+
+    from service.core.adaptations import fit_dataset
+    from service.core.annotations import iter_heldout
+    from service.core.detect import DetectorOptions, box_iou, detect_cascade, landmark_box
+    from service.core.synth import synthetic_sequence
+
+    ann = next(a for a in iter_heldout(data_dir) if a.image_path.name == "indoor_018.jpg")
+    (ad,), _ = fit_dataset(data_dir, data_dir / "candide3" / "candide3.wfm", n_workers=1,
+                           anns=[ann])
+    img = cv2.imread(str(ann.image_path))
+    fr = next(iter(synthetic_sequence(img, ann.points, ad.theta, np.random.default_rng(1004),
+                                      n_frames=2)))
+    grey = cv2.cvtColor(fr.image, cv2.COLOR_BGR2GRAY)
+    truth = landmark_box(fr.points)
+    fine = DetectorOptions(cascade_max_side=640)
+    assert not any(box_iou(b, truth) > 0.3 for b in detect_cascade(grey, fine))
+    local = detect_cascade(grey, replace(fine, cascade_contrast="local"))
+    assert any(box_iou(b, truth) > 0.5 for b in local)
+    r = Tracker(model).track(fr.image, fr.timestamp_ms)
+    assert r.status is TrackStatus.TRACKING
+    iod = np.linalg.norm(fr.points[45] - fr.points[36])
+    assert np.linalg.norm(r.landmarks - fr.points, axis=1).mean() / iod < 0.1
