@@ -627,11 +627,13 @@ def normalise_rows(desc: NDArray[np.float32], clip: np.float32) -> None:
 def warm_up(spec: FrameSpec | None = None) -> None:
     """Compile (first run on a machine, a few seconds) or load the cached kernels now.
 
-    Every per-frame kernel: these of the features, the compiled cascade (``sdm``) and the
-    read-out (``face.read_out``), called with arrays typed as a loaded model's (read-only
-    weights and geometry), so the first frame of a session does not compile or load any.
+    Every per-frame kernel: these of the features (the face frame's geometry, orientations,
+    sampling), the compiled cascade (``sdm``) and the read-out (``face.read_out``), called
+    with arrays typed as a loaded model's (read-only weights and geometry), so the first
+    frame of a session does not compile or load any.
     """
     spec = spec or FrameSpec()
+    face_frame(np.zeros((64, 64), np.uint8), spec, np.array([0.0, 0.0, 0.0, 32.0, 32.0, 20.0]))
     maps = orientation_maps(np.zeros((spec.size, spec.size), np.float32), spec)
     sample_descriptors(maps, spec, np.full((1, 2), spec.size / 2.0))
     from . import face, sdm  # here, not at import: they import this module
