@@ -604,6 +604,17 @@ class _Child:
                                                              sock=self._sock)
         await self.call(_child_ping)
 
+    def exited(self) -> bool:
+        """Whether the process is gone; one that exited before its EOF was read is lost now.
+
+        The channel's EOF reaches the event loop a turn or more after the process died: a
+        session placed on it in between would fail at once (1011). ``is_alive`` asks the
+        kernel (``waitpid``, no blocking).
+        """
+        if self.alive and not self.proc.is_alive():
+            self._lost()
+        return not self.alive
+
     def _lost(self) -> None:
         self.alive = False
         code = self.proc.exitcode
@@ -679,6 +690,10 @@ class _LocalChild:
         self._calls = collections.deque()
         self._wake = asyncio.Event()
         self._task: asyncio.Task[None] | None = None
+
+    def exited(self) -> bool:
+        """Whether this worker's own "child" has shut down."""
+        return not self.alive
 
     async def start(self) -> None:
         """Warm the tracker's compiled kernels up (the first frame's cost); start the turns."""
@@ -783,7 +798,7 @@ class ProcessHost:
 
     async def _least_loaded(self) -> _Child:
         """The live child holding the fewest sessions and uploads (dead ones replaced first)."""
-        if not all(c.alive for c in self.children):
+        if any([c.exited() for c in self.children]):  # a list: every child is asked
             async with self._replacing:  # one replacement, however many sessions notice
                 for i, c in enumerate(self.children):
                     if not c.alive:
@@ -797,7 +812,7 @@ class ProcessHost:
 
     async def _detector(self) -> _Child:
         assert self.detector is not None
-        if not self.detector.alive:
+        if self.detector.exited():
             async with self._replacing:
                 if not self.detector.alive:
                     log.warning("detection process exited (%s); starting a new one",
@@ -869,7 +884,7 @@ class ProcessHost:
     async def _go_home(self, h: SessionHandle) -> None:
         home = h.child
         assert home is not None
-        if not home.alive:  # its home died meanwhile: a new home, the least loaded
+        if home.exited():  # its home died meanwhile: a new home, the least loaded
             home.n_sessions -= 1
             home = await self._least_loaded()
             home.n_sessions += 1

@@ -251,3 +251,34 @@ def test_inline_calls_take_one_event_loop_turn_each(model):
     assert [events[i] for i in calls] == [f"call{i}" for i in range(5)]  # in order
     assert all(b - a >= 2 for a, b in zip(calls, calls[1:], strict=False))  # a turn between
     assert results == [None] * 5
+
+
+def test_no_session_is_placed_on_a_process_that_died_before_its_eof_was_read(model):
+    """A compute process killed a moment ago: its channel's EOF has not reached the event
+    loop yet (the loop has not run since), so it still looks alive. A session opened then
+    must go to a fresh process, not fail 1011 on the dead one (the kernel is asked)."""
+    import asyncio
+
+    from service import settings
+    from service.web.compute import ProcessHost
+
+    async def run():
+        host = ProcessHost(settings.default_model_path(), 1)
+        await host.start()
+        try:
+            victim = host.children[0]
+            os.kill(victim.proc.pid, signal.SIGKILL)
+            # wait, without running the loop and without reaping it, until it is a zombie
+            deadline = time.monotonic() + 10
+            while os.waitid(os.P_PID, victim.proc.pid,
+                            os.WEXITED | os.WNOHANG | os.WNOWAIT) is None:
+                assert time.monotonic() < deadline
+                time.sleep(0.01)
+            assert victim.alive  # the EOF is still unread
+            h = await host.open("s1", SessionOptions(), SPEC, ReplyOptions())
+            assert host.children[0] is not victim and h.child is host.children[0]
+            await host.close(h)
+        finally:
+            host.shutdown()
+
+    asyncio.run(run())
