@@ -11,7 +11,6 @@ stuffing filter and, after a segment, the caller rewinds 14 raw bit positions.
 from __future__ import annotations
 
 from bisect import bisect_left
-from collections.abc import Sequence
 
 import numpy as np
 
@@ -158,54 +157,6 @@ class ArithEncoder:
         neg = model.neg_cumul
         self.encode(-neg[symbol], -neg[symbol + 1], -neg[0])
         model.update(symbol)
-
-    def encode_adaptive_run(self, models: Sequence[AdaptiveModel], symbols: Sequence[int]) -> None:
-        """:meth:`encode_adaptive` of each ``symbols[k]`` with ``models[k]``, in order.
-
-        The same arithmetic as one call per symbol, with the coder's state in local
-        variables: a P frame codes a few dozen FAPs, and the per-call and attribute costs
-        were most of the encoder's time (tested equal bit for bit).
-        """
-        low, high, pending, zero_run = self.low, self.high, self.pending, self.zero_run
-        bits = self.bits
-        append = bits.append
-        for model, symbol in zip(models, symbols, strict=True):
-            neg = model.neg_cumul
-            length = high - low + 1
-            total = -neg[0]
-            high = low - 1 + length * -neg[symbol] // total
-            low = low + length * -neg[symbol + 1] // total
-            while True:
-                if high < Q2:
-                    bit = 0
-                elif low >= Q2:
-                    bit = 1
-                    low -= Q2
-                    high -= Q2
-                elif low >= Q1 and high < Q3:
-                    pending += 1
-                    low = 2 * (low - Q1)
-                    high = 2 * (high - Q1) + 1
-                    continue
-                else:
-                    break
-                # _output(bit): the bit, then the pending opposite bits, with stuffing
-                for b in (bit,) if not pending else (bit,) + (1 - bit,) * pending:
-                    if zero_run == MAX_ZEROS:
-                        append(1)
-                        zero_run = 0
-                    append(b)
-                    zero_run = zero_run + 1 if b == 0 else 0
-                pending = 0
-                low *= 2
-                high = 2 * high + 1
-            if neg[0] == -MAX_FREQ:
-                model.update(symbol)
-            else:
-                model.freq[symbol] += 1
-                for k in range(symbol + 1):
-                    neg[k] -= 1
-        self.low, self.high, self.pending, self.zero_run = low, high, pending, zero_run
 
     def flush(self) -> list[int]:
         """End the segment and return its bits (``zero_run`` keeps the final run)."""

@@ -1230,31 +1230,18 @@ class FbaEncoder:
             if not st.ve_p_min[k] <= dq <= st.ve_p_max[k]:
                 return None
             ve_syms.append(dq)
-        idx: list[int] = []
-        dqs: list[int] = []
+        syms: list[tuple[int, int]] = []
         fits = True
         prev, p_min, p_max, max_dq = st.prev, st.p_min, st.p_max, self._max_dq
-        mask = st.mask
         for i in range(2, N_FAPS):
-            if mask[i]:
-                qstep = _QP[i] * q
-                x = targets[i] - prev[i]
-                # _quant, inline (this loop runs for every masked FAP of every frame)
-                if qstep == 0:
-                    dq = x
-                else:
-                    a = x if x >= 0 else -x
-                    half = qstep // 2
-                    dq = 0 if a <= half else (a + half) // qstep
-                    if x < 0:
-                        dq = -dq
+            if st.mask[i]:
+                dq = _quant(targets[i] - prev[i], _QP[i] * q)
                 a = dq if dq >= 0 else -dq
                 if a > max_dq[i]:
                     max_dq[i] = a
                 if not p_min[i] <= dq <= p_max[i]:
                     fits = False
-                idx.append(i)
-                dqs.append(dq)
+                syms.append((i, dq))
         self._n_p_seen += 1
         if not fits:
             return None
@@ -1276,11 +1263,10 @@ class FbaEncoder:
             fb.write(defbits[2], 1)
         enc = ArithEncoder()
         models = st.models
-        run = [models[i] for i in idx]
-        assert None not in run
-        symbols = [dq - p_min[i] for i, dq in zip(idx, dqs, strict=True)]
-        enc.encode_adaptive_run(run, symbols)  # type: ignore[arg-type]
-        for i, dq in zip(idx, dqs, strict=True):
+        for i, dq in syms:
+            model = models[i]
+            assert model is not None
+            enc.encode_adaptive(model, dq - p_min[i])
             prev[i] += _dequant(dq, _QP[i] * q)
         fb.segment(enc)
         start = 0 if self.options.plane_start_codes == "all" else self._writer.n_acc
