@@ -298,7 +298,8 @@ def face_frame_reference(
     """
     _, _, rz, tx, ty, scale = pose
     k = spec.ref_scale / scale
-    x0, y0, x1, y1 = _square(image.shape[:2], spec, tx, ty, k)
+    x0, y0, x1, y1 = _square_box(image.shape[0], image.shape[1], spec.size, float(tx),
+                                 float(ty), float(k))
     roi = image[y0:y1, x0:x1]
     if roi.ndim == 3:
         roi = cv2.cvtColor(roi, cv2.COLOR_BGR2GRAY)
@@ -309,12 +310,6 @@ def face_frame_reference(
         roi = cv2.pyrDown(roi)
         n += 1
     return _warp_region(roi, spec, rz, k, 0.5**n, (tx, ty), (x0, y0))
-
-
-def _square(shape: tuple[int, ...], spec: FrameSpec, tx: float, ty: float, k: float
-            ) -> tuple[int, int, int, int]:
-    """The square region ``x0, y0, x1, y1`` around the face, clipped to an image of ``shape``."""
-    return _square_box(shape[0], shape[1], spec.size, float(tx), float(ty), float(k))
 
 
 def _warp_region(

@@ -417,9 +417,8 @@ def run_cascade_reference(
 @dataclass(frozen=True)
 class _Stacked:
     ids: tuple[int, ...]
-    weights_t: NDArray[np.float32]  # (n_stages, P, D): each stage's weights_t
     offsets: NDArray[np.float32]  # (n_stages, P)
-    weights_q: NDArray[np.int16]  # (n_stages, P, D): weights_t / weights_scale, rounded
+    weights_q: NDArray[np.int16]  # (n_stages, P, D): each stage's weights_t / weights_scale
     weights_scale: NDArray[np.float32]  # (n_stages, P): each row's largest |weight| / 32767
 
 
@@ -439,19 +438,18 @@ def quantise_rows(w: NDArray[np.float32]) -> tuple[NDArray[np.int16], NDArray[np
 
 
 def _stacked(stages: Sequence[SdmStage]) -> _Stacked:
-    """The stages' weights in one contiguous array.
+    """The stages' weights in one contiguous array, as int16 rows and their scales.
 
     Built once per cascade and kept on its first stage, like the stages' other cached arrays.
     """
     ids = tuple(id(s) for s in stages)
     got = stages[0].__dict__.get("_stacked")
     if got is None or got.ids != ids:
-        w = np.ascontiguousarray(np.stack([s.weights_t for s in stages]), dtype=np.float32)
-        q, scale = quantise_rows(w)
-        got = _Stacked(ids, w, np.ascontiguousarray(np.stack([s.offset for s in stages]),
-                                                    dtype=np.float32),
+        q, scale = quantise_rows(np.stack([s.weights_t for s in stages]).astype(np.float32))
+        got = _Stacked(ids, np.ascontiguousarray(np.stack([s.offset for s in stages]),
+                                                 dtype=np.float32),
                        np.ascontiguousarray(q), np.ascontiguousarray(scale))
-        for a in (got.weights_t, got.offsets, got.weights_q, got.weights_scale):
+        for a in (got.offsets, got.weights_q, got.weights_scale):
             a.setflags(write=False)
         stages[0].__dict__["_stacked"] = got
     return got
