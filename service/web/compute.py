@@ -824,14 +824,26 @@ class ProcessHost:
         return self.detector
 
     async def _place(self, fn: Any, *args: Any) -> tuple[_Child, Any]:
-        """Create a session or upload with ``fn(*args)`` in the least-loaded child."""
-        child = await self._least_loaded()
-        child.n_sessions += 1
-        try:
-            return child, await child.call(fn, *args)
-        except BaseException:
-            child.n_sessions -= 1
-            raise
+        """Create a session or upload with ``fn(*args)`` in the least-loaded child.
+
+        A process that dies while the session is being created (still exiting when it was
+        chosen, so it looked alive) leaves nothing of it behind: the session is placed again,
+        on a live or a fresh process. Each failure loses one process, so after as many tries
+        as there are processes every one left is fresh.
+        """
+        for attempt in range(len(self.children) + 1):
+            child = await self._least_loaded()
+            child.n_sessions += 1
+            try:
+                return child, await child.call(fn, *args)
+            except ComputeLost:
+                child.n_sessions -= 1
+                if attempt == len(self.children):
+                    raise
+            except BaseException:
+                child.n_sessions -= 1
+                raise
+        raise AssertionError("unreachable")
 
     @staticmethod
     async def _release(child: _Child | None, fn: Any, *args: Any) -> None:

@@ -282,3 +282,29 @@ def test_no_session_is_placed_on_a_process_that_died_before_its_eof_was_read(mod
             host.shutdown()
 
     asyncio.run(run())
+
+
+def test_a_session_placed_on_a_process_still_exiting_is_placed_again(model):
+    """A process killed a moment ago may still be exiting when it is chosen (the kernel has
+    not made it a zombie yet, so it looks alive): the new session, of which nothing exists
+    yet, goes to a fresh process instead of failing 1011."""
+    import asyncio
+
+    from service import settings
+    from service.web.compute import ProcessHost
+
+    async def run():
+        host = ProcessHost(settings.default_model_path(), 1)
+        await host.start()
+        try:
+            victim = host.children[0]
+            victim.proc.is_alive = lambda: True  # still exiting, as far as anyone can tell
+            os.kill(victim.proc.pid, signal.SIGKILL)
+            h = await host.open("s1", SessionOptions(), SPEC, ReplyOptions())
+            assert not victim.alive and host.children[0] is not victim
+            assert h.child is host.children[0] and h.child.n_sessions == 1
+            await host.close(h)
+        finally:
+            host.shutdown()
+
+    asyncio.run(run())
