@@ -10,7 +10,7 @@ decode of the same frames as the unit (all timed in the same loop).
 110 px inter-ocular distance: a video-phone selfie) with known landmarks: the error of both
 against the truth.
 
-    taskset -c 1 .venv/bin/python bench/bench_reduced_decode.py [--synth 10]
+    taskset -c 1 .venv/bin/python bench/bench_reduced_decode.py [--synth 10] [--model M.npz]
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from service import settings  # noqa: E402
-from service.core.model import ensure_model  # noqa: E402
+from service.core.model import ensure_model, load_model  # noqa: E402
 from service.core.tracker import Tracker  # noqa: E402
 from service.core.video import read_frames  # noqa: E402
 
@@ -119,9 +119,10 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--synth", type=int, default=0, metavar="N")
+    ap.add_argument("--model", type=Path, default=None, help="model file (default: the built one)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
-    model = ensure_model()
+    model = load_model(args.model, accept_older=True) if args.model else ensure_model()
     print(f"load {os.getloadavg()[0]:.2f}")
     print("| clip | frames | at half size | landmark diff / IOD mean | max | BGR decode us "
           "| full: decode grey + track us | half: decode + track us | track / BGR decode, "

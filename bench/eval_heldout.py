@@ -35,6 +35,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -362,7 +363,7 @@ def tables(res: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", nargs="+", default=[f"current={settings.default_model_path()}"],
-                    help="name=path.npz[:norefine][,nocal] ...")
+                    help="name=path.npz[:norefine][,nocal][,nofine] ...")
     ap.add_argument("--limit", type=int, default=None, help="first N faces of each set")
     ap.add_argument("--n-synth", type=int, default=8)
     ap.add_argument("--n-frames", type=int, default=150)
@@ -382,6 +383,8 @@ def main(argv=None) -> int:
         # ablations of the same model: norefine reports the unrefined read-out, nocal never
         # calibrates the person's shape units (they are fitted afresh on every frame)
         flags = set(flag.split(",")) if flag else set()
+        if "nofine" in flags:  # the same model without its fine refinement
+            m = replace(m, fine=None, fine_spec=None, fine_points=None)
         models[name] = (m, TrackerOptions(refine_landmarks="norefine" not in flags,
                                           calibration_frames=0 if "nocal" in flags else
                                           TrackerOptions().calibration_frames))

@@ -248,7 +248,7 @@ def tables(res: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", nargs="+", default=[f"current={settings.default_model_path()}"],
-                    help="name=path.npz[:rigid] ...")
+                    help="name=path.npz[:rigid|:decouple] ...")
     ap.add_argument("--sections", default="synth,clips")
     ap.add_argument("--n-synth", type=int, default=8)
     ap.add_argument("--max-frames", type=int, default=None, help="per clip")
@@ -264,8 +264,10 @@ def main(argv=None) -> int:
         name, path = spec.split("=", 1)
         path, _, flag = path.partition(":")
         m = load_model(Path(path), accept_older=True)
-        # rigid: the same model reporting the rigid points' pitch (TrackerOptions.rigid_pitch)
-        models[name] = (m, TrackerOptions(rigid_pitch=flag == "rigid"))
+        # rigid: the same model reporting the rigid points' pitch (TrackerOptions.rigid_pitch);
+        # decouple: less its learnt pitch/expression coupling (TrackerOptions.decouple_pitch)
+        models[name] = (m, TrackerOptions(rigid_pitch=flag == "rigid",
+                                          decouple_pitch=flag == "decouple"))
     res: dict = {"command": " ".join(sys.argv)}
     sections = set(args.sections.split(","))
     if "synth" in sections:

@@ -49,7 +49,9 @@ __all__ = [
     "FrameSpec",
     "face_frame",
     "face_frame_reference",
+    "frame_maps",
     "frame_transform",
+    "gradient_maps",
     "orientation_maps",
     "orientation_maps_reference",
     "sample_descriptors",
@@ -81,6 +83,10 @@ class FrameSpec:
         Cells per side of a descriptor.
     clip : float
         SIFT-style clipping value.
+    kind : str
+        ``"orientation"``: soft-binned gradient orientations (:func:`orientation_maps`);
+        ``"gradient"``: the signed and absolute gradient sums of SURF (:func:`gradient_maps`,
+        ``n_bins`` 4).
     """
 
     size: int = 96
@@ -90,10 +96,14 @@ class FrameSpec:
     cell: int = 4
     grid: int = 4
     clip: float = 0.2
+    kind: str = "orientation"
 
     def __post_init__(self) -> None:
         if self.size < 32 or self.ref_scale <= 0 or self.n_bins < 2 or self.grid < 1:
             raise ValueError(f"invalid FrameSpec {self}")
+        if self.kind not in ("orientation", "gradient") or (
+                self.kind == "gradient" and self.n_bins != 4):
+            raise ValueError(f"FrameSpec: kind {self.kind!r} (gradient maps have 4 channels)")
         if self.cell < 2 or self.cell % 2 or self.size % 2:
             raise ValueError("FrameSpec: cell and size must be even (cells pool a stride-2 grid)")
 
@@ -353,6 +363,29 @@ def orientation_maps(frame: NDArray[np.float32], spec: FrameSpec) -> NDArray[np.
     return _orientation_cells(np.ascontiguousarray(f), spec.n_bins, spec.cell // 2)
 
 
+def gradient_maps(frame: NDArray[np.float32], spec: FrameSpec) -> NDArray[np.float32]:
+    """Cell sums of ``dx, dy, |dx|, |dy|`` (SURF's), on :func:`orientation_maps`' grid.
+
+    Central differences (none across the frame's border: reflected, as ``cv2.Sobel``),
+    summed over 2x2 pixel blocks, then over ``cell/2`` x ``cell/2`` blocks (one compiled
+    pass, :func:`_gradient_cells`). A quarter of the orientation maps' work per pixel: no
+    angle, no bins to scatter into.
+
+    Returns
+    -------
+    maps : ndarray of shape (G, G, 4), float32
+    """
+    f = frame if frame.dtype == np.float32 else frame.astype(np.float32)
+    return _gradient_cells(np.ascontiguousarray(f), spec.cell // 2)
+
+
+def frame_maps(frame: NDArray[np.float32], spec: FrameSpec) -> NDArray[np.float32]:
+    """The cell maps ``spec.kind`` names (:func:`orientation_maps` or :func:`gradient_maps`)."""
+    if spec.kind == "gradient":
+        return gradient_maps(frame, spec)
+    return orientation_maps(frame, spec)
+
+
 def orientation_maps_reference(frame: NDArray[np.float32],
                                spec: FrameSpec) -> NDArray[np.float32]:
     """:func:`orientation_maps` through OpenCV (``Sobel``, ``cartToPolar``) and one kernel.
@@ -464,6 +497,48 @@ def _orientation_cells(frame: NDArray[np.float32], nb: int, k: int) -> NDArray[n
                 for t in range(n):
                     crow[t] += np.float32(src[t])
     return cell.reshape(g, gw, nb)
+
+
+@njit(**_FAST)
+def _gradient_cells(frame: NDArray[np.float32], k: int) -> NDArray[np.float32]:
+    h, w = frame.shape
+    half_h, half_w = h // 2, w // 2
+    g = half_h - k + 1
+    gw = half_w - k + 1
+    pooled = np.empty((half_h, half_w * 4), np.float32)
+    zero = np.float32(0.0)
+    for yy in range(half_h):  # a 2x2 block at a time: each sum is written once
+        prow = pooled[yy]
+        y0, y1 = 2 * yy, 2 * yy + 1
+        r0, r1 = frame[y0], frame[y1]
+        # reflected rows at the border: no vertical gradient there
+        u0 = frame[y0 - 1] if y0 > 0 else r1
+        d0 = r1
+        u1 = r0
+        d1 = frame[y1 + 1] if y1 < h - 1 else r0
+        for xx in range(half_w):
+            x0, x1 = 2 * xx, 2 * xx + 1
+            a0 = r0[x0 + 1] - r0[x0 - 1] if x0 > 0 else zero
+            a1 = r0[x1 + 1] - r0[x1 - 1] if x1 < w - 1 else zero
+            b0 = r1[x0 + 1] - r1[x0 - 1] if x0 > 0 else zero
+            b1 = r1[x1 + 1] - r1[x1 - 1] if x1 < w - 1 else zero
+            c0, c1 = d0[x0] - u0[x0], d0[x1] - u0[x1]
+            e0, e1 = d1[x0] - u1[x0], d1[x1] - u1[x1]
+            o = xx * 4
+            prow[o] = (a0 + a1) + (b0 + b1)
+            prow[o + 1] = (c0 + c1) + (e0 + e1)
+            prow[o + 2] = (abs(a0) + abs(a1)) + (abs(b0) + abs(b1))
+            prow[o + 3] = (abs(c0) + abs(c1)) + (abs(e0) + abs(e1))
+    n = gw * 4
+    cell = np.zeros((g, n), np.float32)
+    for i in range(g):
+        crow = cell[i]
+        for dy in range(k):
+            src_row = pooled[i + dy]
+            for dx in range(k):
+                for t in range(n):
+                    crow[t] += src_row[dx * 4 + t]
+    return cell.reshape(g, gw, 4)
 
 
 @njit(cache=True, nogil=True)
@@ -584,6 +659,10 @@ def interpolate_point(
                 for b in range(8):
                     out[o + b] = (top[a + b] * w0 + top[a + 8 + b] * w1
                                   + bottom[a + b] * w2 + bottom[a + 8 + b] * w3)
+            elif nb == 4:  # gradient maps (FrameSpec.kind "gradient")
+                for b in range(4):
+                    out[o + b] = (top[a + b] * w0 + top[a + 4 + b] * w1
+                                  + bottom[a + b] * w2 + bottom[a + 4 + b] * w3)
             else:
                 for b in range(nb):  # the bilinear interpolation of the four nodes
                     out[o + b] = (top[a + b] * w0 + top[a + nb + b] * w1
@@ -631,6 +710,7 @@ def warm_up(spec: FrameSpec | None = None) -> None:
     face_frame(np.zeros((64, 64), np.uint8), spec, np.array([0.0, 0.0, 0.0, 32.0, 32.0, 20.0]))
     maps = orientation_maps(np.zeros((spec.size, spec.size), np.float32), spec)
     sample_descriptors(maps, spec, np.full((1, 2), spec.size / 2.0))
+    gradient_maps(np.zeros((spec.size, spec.size), np.float32), spec)
     from . import face, sdm  # here, not at import: they import this module
 
     def ro(a: NDArray) -> NDArray:

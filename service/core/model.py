@@ -42,7 +42,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-MODEL_FORMAT = 3
+MODEL_FORMAT = 4
 DEFAULT_MODEL_NAME = settings.DEFAULT_MODEL_NAME
 
 
@@ -122,6 +122,14 @@ class ActiveModel:
         Read-outs of the face as a landmark markup (``"ibug68"``, ``"imm58"``).
     refiner : LandmarkRefiner or None
         Local correction of the iBUG-68 read-out (``refine.py``).
+    fine, fine_spec, fine_points : LandmarkRefiner, FrameSpec, ndarray of int64; or None
+        A second correction of the refined points ``fine_points`` (iBUG-68 indices) on a face
+        frame of its own, at a higher resolution than the cascade's
+        (:func:`refine.fine_pass`).
+    pitch_au : ndarray of shape (7,), float64, or None
+        The pitch (radians) the fit reads per unit of each action unit while the head does not
+        move, measured on renders (:func:`learn_pitch_coupling`); the tracker reports the pitch
+        less this share of the units' change from the person's neutral face.
     skin : SkinModel or None
         The skin-colour model of the face finder (``detect.load_skin_model``), attached by
         :func:`load_model`.
@@ -143,6 +151,10 @@ class ActiveModel:
     heads: dict = field(default_factory=dict)
     skin: object | None = None
     refiner: LandmarkRefiner | None = None
+    fine: LandmarkRefiner | None = None
+    fine_spec: FrameSpec | None = None
+    fine_points: NDArray[np.int64] | None = None
+    pitch_au: NDArray[np.float64] | None = None
 
     @property
     def lgeom(self) -> FaceGeometry:
@@ -164,6 +176,15 @@ class ActiveModel:
         return th
 
 
+#: The fine refinement's face frame: 1.5x the cascade frame's resolution over the region of
+#: the 68 points (x -0.64..0.64, y -0.39..0.86 model units, plus a descriptor's half-width),
+#: SURF's gradient sums in 4x4 cells of 4 px (BENCHMARKS.md, issue 10 session 7: 100 px per
+#: unit and orientation bins were 0.0004 better on held-out faces, for twice the time).
+FINE_POINTS: tuple[int, ...] = tuple(range(68))
+FINE_SPEC = FrameSpec(size=120, ref_scale=75.0, centre_y=-0.235, n_bins=4, clip=1.0,
+                      kind="gradient")
+
+
 @dataclass(frozen=True)
 class BuildOptions:
     """Options of :func:`build_model`."""
@@ -178,6 +199,12 @@ class BuildOptions:
     degrade_fraction: float = 0.5  # crops given video-phone degradations (adaptations.degrade)
     expression_fraction: float = 0.3  # crops re-rendered with other action units, same pose
     refine: bool = True  # train the local landmark refinement (refine.py)
+    #: the second, finer refinement's own face frame (None: no second refinement)
+    fine_spec: FrameSpec | None = FINE_SPEC
+    fine_points: tuple[int, ...] = FINE_POINTS  # the iBUG-68 points the fine stage corrects
+    #: training crops' pixels per model unit (the data's faces go up to ~100: the fine frame's
+    #: 75 needs crops that have it; the cascade frame's 50 is cut from them by pyrDown)
+    crop_scale: tuple[float, float] = (28.0, 110.0)
     max_images: int | None = None  # a seeded subsample of the faces (quick experiments)
 
 
@@ -291,7 +318,7 @@ def build_model(
     au = np.stack([a.theta[AU] for a in accepted])
     su_mean = mean_shape(accepted)
     perm = mirror_permutation(geom)
-    crops = make_crops(accepted, rng=rng, mirror_perm=perm)
+    crops = make_crops(accepted, rng=rng, mirror_perm=perm, scale_range=options.crop_scale)
     n_expr = 0
     if options.expression_fraction > 0:
         crops, n_expr = _expression_crops(crops, geom, au, options.expression_fraction, rng)
@@ -324,12 +351,20 @@ def build_model(
     )
     t_sdm = time.perf_counter() - t1
     refiner, refine_report = None, None
+    fine, fine_report = None, None
     head = heads.get("ibug68")
     if options.refine and head is not None:
         refiner, refine_report, pos = _train_refiner(crops, geom, options.spec, head, samples,
                                                      rng)
         say(f"landmark refinement: alpha {refine_report['alpha']}, val "
             f"{refine_report['val_px_before']:.2f} -> {refine_report['val_px_after']:.2f} px")
+        if options.fine_spec is not None:
+            fine, fine_report = _train_fine(greys, crops, geom, options.spec, options.fine_spec,
+                                            head, refiner, samples, pos,
+                                            np.asarray(options.fine_points, np.int64))
+            say(f"fine refinement: alpha {fine_report['alpha']}, val "
+                f"{fine_report['val_px_before']:.2f} -> {fine_report['val_px_after']:.2f} px "
+                f"(its frame's pixels)")
         quality, threshold, q_report = _train_quality_markup(
             greys, crops, geom, options.spec, landmarks, stages, x_final, samples, pos, su_mean,
             rng, head, refiner)
@@ -357,6 +392,7 @@ def build_model(
         "fit_residual_median": float(np.median([a.residual for a in accepted])),
         "sdm_report": report,
         "refine_report": refine_report,
+        "fine_report": fine_report,
         "quality_report": q_report,
         "n_degraded": n_deg,
         "n_expression_rendered": n_expr,
@@ -386,6 +422,9 @@ def build_model(
         paper=paper,
         heads=heads,
         refiner=refiner,
+        fine=fine,
+        fine_spec=options.fine_spec if fine is not None else None,
+        fine_points=_ro(np.asarray(options.fine_points, np.int64)) if fine is not None else None,
     )
 
 
@@ -461,6 +500,33 @@ def _train_refiner(crops, geom, spec, head, samples, rng):
         target[r] = (c.points @ lin.T + aff[:, 2]) - pf
     refiner, report = train_refiner(desc, target, samples["is_val"][idx])
     return refiner, report, idx
+
+
+def _train_fine(greys, crops, geom, spec, fine_spec, head, refiner, samples, idx, points):
+    """Train the fine refinement on the first refinement's output, same samples.
+
+    Each sample's own face frame at ``fine_spec`` is cut from its crop at the sample's final
+    cascade pose; descriptors at the first refinement's points, targets the annotated points
+    minus those (fine-frame pixels); validation people as the cascade's.
+    """
+    from .features import face_frame, frame_maps, sample_descriptors
+    from .refine import train_refiner
+
+    desc = np.empty((len(idx), len(points), fine_spec.desc_len), np.float32)
+    target = np.empty((len(idx), len(points), 2))
+    for r, j in enumerate(idx):
+        i = samples["img"][j]
+        c = crops[i]
+        th = samples["theta"][j]
+        maps, aff = samples["frames"][j]
+        p1 = refiner.refine(maps, spec, aff, head.points(geom, th))[0][points]
+        frame, aff2 = face_frame(greys[i], fine_spec, th[:6])
+        maps2 = frame_maps(frame, fine_spec)
+        lin = aff2[:, :2]
+        pf = p1 @ lin.T + aff2[:, 2]
+        desc[r] = sample_descriptors(maps2, fine_spec, pf)
+        target[r] = (c.points[points] @ lin.T + aff2[:, 2]) - pf
+    return train_refiner(desc, target, samples["is_val"][idx], alphas=(0.03, 0.1, 0.3, 1.0, 3.0))
 
 
 def _markup_error(points, crop) -> float:
@@ -594,6 +660,15 @@ def save_model(model: ActiveModel, path: Path) -> None:
         arrays["refine_mu"] = model.refiner.mu
         arrays["refine_w"] = model.refiner.weights
         arrays["refine_b"] = model.refiner.bias
+    if model.fine is not None:
+        if model.fine_spec is None or model.fine_points is None:
+            raise ValueError("a fine refinement needs its frame spec and points")
+        arrays["fine_mu"] = model.fine.mu
+        arrays["fine_w"] = model.fine.weights
+        arrays["fine_b"] = model.fine.bias
+        arrays["fine_points"] = model.fine_points
+    if model.pitch_au is not None:
+        arrays["pitch_au"] = model.pitch_au
     for name, head in model.heads.items():
         arrays[f"head_{name}_anchors"] = head.anchors
         arrays[f"head_{name}_offsets"] = head.offsets
@@ -610,6 +685,8 @@ def save_model(model: ActiveModel, path: Path) -> None:
         "q_log": model.quality.log_target,
         "q_extra": model.quality.n_extra,
         "refine_alpha": None if model.refiner is None else model.refiner.alpha,
+        "fine_alpha": None if model.fine is None else model.fine.alpha,
+        "fine_spec": None if model.fine_spec is None else model.fine_spec.__dict__,
         "error_threshold": model.error_threshold,
         "info": model.info,
         "paper": model.paper is not None,
@@ -629,7 +706,7 @@ def save_model(model: ActiveModel, path: Path) -> None:
 
 #: Older formats :func:`load_model` can still read with ``accept_older`` (benchmarks that
 #: compare a new model with the previous one in one run).
-_READABLE_FORMATS = (2,)
+_READABLE_FORMATS = (2, 3)
 
 
 def load_model(path: Path, *, with_skin: bool = True, accept_older: bool = False
@@ -638,7 +715,8 @@ def load_model(path: Path, *, with_skin: bool = True, accept_older: bool = False
 
     With ``with_skin`` the skin-colour model of the face finder is attached too (built into
     the model directory on first use). ``accept_older`` reads the previous format too
-    (format 2: no landmark refinement, a linear fit-quality estimate).
+    (format 2: no landmark refinement, a linear fit-quality estimate; format 3: no fine
+    refinement, trained on crops of up to 60 px per model unit).
 
     Raises
     ------
@@ -679,6 +757,11 @@ def load_model(path: Path, *, with_skin: bool = True, accept_older: bool = False
     if "refine_w" in a:
         refiner = LandmarkRefiner(a["refine_mu"], a["refine_w"], a["refine_b"],
                                   header["refine_alpha"])
+    fine = fine_spec = fine_points = None
+    if "fine_w" in a:
+        fine = LandmarkRefiner(a["fine_mu"], a["fine_w"], a["fine_b"], header["fine_alpha"])
+        fine_spec = FrameSpec(**header["fine_spec"])
+        fine_points = a["fine_points"] if "fine_points" in a else _ro(np.arange(68))
     warm_up()  # compile (or load the cached) feature kernels now, not on the first frame
     return ActiveModel(
         geom=geom,
@@ -697,6 +780,10 @@ def load_model(path: Path, *, with_skin: bool = True, accept_older: bool = False
         paper=paper,
         heads=heads,
         refiner=refiner,
+        fine=fine,
+        fine_spec=fine_spec,
+        fine_points=fine_points,
+        pitch_au=a.get("pitch_au"),
         skin=_skin_model() if with_skin else None,
     )
 

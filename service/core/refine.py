@@ -21,9 +21,9 @@ from numba import njit
 from numpy.typing import NDArray
 
 from .face import read_out
-from .features import FrameSpec, _sample
+from .features import FrameSpec, _sample, face_frame_scaled, frame_maps
 
-__all__ = ["LandmarkRefiner", "refine_tail", "train_refiner"]
+__all__ = ["LandmarkRefiner", "fine_pass", "refine_tail", "train_refiner"]
 
 
 @dataclass(frozen=True)
@@ -116,6 +116,24 @@ def refine_tail(refiner: LandmarkRefiner, maps: NDArray, spec: FrameSpec,
                                 head.anchors, head.offsets)  # type: ignore[attr-defined]
     lms, lengths = refiner.refine(maps, spec, affine, lms0)
     return verts, pts, lms0, lms, lengths
+
+
+def fine_pass(fine: LandmarkRefiner, spec: FrameSpec, which: NDArray[np.int64], image: NDArray,
+              image_scale: int, theta: NDArray[np.float64], points: NDArray[np.float64]
+              ) -> tuple[NDArray[np.float64], NDArray[np.float32]]:
+    """The fine refinement: ``points[which]`` corrected on a face frame of ``spec``'s own.
+
+    The frame is cut from ``image`` (decoded at ``1 / image_scale``, as the cascade's) at the
+    fitted pose ``theta``; returns all the points (the others unchanged) and the
+    corrections' lengths (its pixels).
+    """
+    frame, affine = face_frame_scaled(image, spec, theta[:6], image_scale)
+    maps = frame_maps(frame, spec)
+    if len(which) == len(points):  # all of them (the default): no copies
+        return fine.refine(maps, spec, affine, points)
+    out = points.copy()
+    out[which], lengths = fine.refine(maps, spec, affine, points[which])
+    return out, lengths
 
 
 def train_refiner(

@@ -30,7 +30,7 @@ from .face import (
     rigid_pose,
 )
 from .model import ActiveModel
-from .refine import refine_tail
+from .refine import fine_pass, refine_tail
 from .sdm import run_cascade
 from .types import Box, Pose, TrackResult, TrackStatus
 
@@ -89,6 +89,13 @@ class TrackerOptions:
         5) it lowers the spread of the pitch against an independent estimate on 4 of 5
         clips but raises the pitch error on the synthetic renders, and its difference still
         correlates with the action units.
+    decouple_pitch : bool
+        Report the pitch less what the model's expression renders say the fit reads into it
+        from the action units' change off the person's neutral face (``model.pitch_au``,
+        :func:`coupling.learn_pitch_coupling`; nothing when the model has none). The mesh,
+        units and landmarks are unchanged. Off by default: measured (BENCHMARKS.md, issue 10
+        session 7) it takes the units out of the renders' pitch (|r| 0.23 -> 0.09) but not
+        out of the real clips' (better on one of five, worse on another).
     """
 
     mode: str = "default"
@@ -106,6 +113,7 @@ class TrackerOptions:
     max_detect_side: int = 640
     refine_landmarks: bool = True
     rigid_pitch: bool = False
+    decouple_pitch: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in ("default", "paper"):
@@ -338,7 +346,10 @@ class Tracker:
         th = self._theta
         if th is None or self._bad or self.options.mode == "paper":
             return 1
-        k = self.model.spec.ref_scale / float(th[5])
+        ref = self.model.spec.ref_scale
+        if self.model.fine_spec is not None:
+            ref = max(ref, self.model.fine_spec.ref_scale)
+        k = ref / float(th[5])
         return 2 if k * 1.1 < 0.75 else 1
 
     def track(self, image: NDArray[np.uint8], timestamp_ms: int, *, image_scale: int = 1,
@@ -451,9 +462,14 @@ class Tracker:
         th[AU] = 0.0
         return th
 
-    def _fit(self, image: NDArray[np.uint8], theta0: NDArray[np.float64], scale: int = 1
+    def _fit(self, image: NDArray[np.uint8], theta0: NDArray[np.float64], scale: int = 1,
+             fine: bool = True
              ) -> tuple[NDArray[np.float64], float, int, NDArray[np.float64] | None]:
-        """Parameters, predicted error, iterations and (refined) iBUG-68 read-out or None."""
+        """Parameters, predicted error, iterations and (refined) iBUG-68 read-out or None.
+
+        ``fine``: the read-out gets the model's fine refinement too (:meth:`_fine`); a
+        detection fits many candidates without it and refines only the one it keeps.
+        """
         m = self.model
         if self.options.mode == "paper":
             from .aam import search
@@ -476,12 +492,22 @@ class Tracker:
                                                      m.geom, head)
         self._readout = (th, verts, pts, lms0)  # _result reuses it for the same parameters
         err = m.quality.predict(phi, lengths)
-        return th, err, len(m.stages), lms if self.options.refine_landmarks else None
+        if not self.options.refine_landmarks:
+            return th, err, len(m.stages), None
+        return th, err, len(m.stages), self._fine(image, scale, th, lms) if fine else lms
+
+    def _fine(self, image: NDArray[np.uint8], scale: int, th: NDArray[np.float64],
+              lms: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``lms`` after the model's fine refinement (unchanged when it has none)."""
+        m = self.model
+        if m.fine is None or m.fine_spec is None or m.fine_points is None:
+            return lms
+        return fine_pass(m.fine, m.fine_spec, m.fine_points, image, scale, th, lms)[0]
 
     def _fit_from(self, image, theta0) -> Candidate:
-        th, err, _, lms = self._fit(image, theta0)
+        th, err, _, lms = self._fit(image, theta0, fine=False)
         for _ in range(self.options.refine_passes):
-            th2, err2, _, lms2 = self._fit(image, self._start(th))
+            th2, err2, _, lms2 = self._fit(image, self._start(th), fine=False)
             if err2 <= err or not np.isfinite(err):
                 th, err, lms = th2, err2, lms2
         if not self._plausible(th, image.shape):
@@ -533,6 +559,8 @@ class Tracker:
         if not cands:
             return None
         best = min(cands, key=lambda c: c.error)
+        if best.source != "track" and best.landmarks is not None:
+            best = replace(best, landmarks=self._fine(image, 1, best.theta, best.landmarks))
         if best.source != "track" and best.error <= self.error_threshold:
             self.detection_sources[best.source] = self.detection_sources.get(best.source, 0) + 1
         return best
@@ -597,6 +625,10 @@ class Tracker:
             lms = lms0
         elif self.options.rigid_pitch and head is not None and status is TrackStatus.TRACKING:
             pose = self._rigid_pitch(th, lms, head)
+        c = self.model.pitch_au
+        if c is not None and self.options.decouple_pitch and self.options.mode == "default":
+            pose = pose.copy()
+            pose[0] -= float(c @ (th[AU] - self._au0))
         return TrackResult(status=status, timestamp_ms=ts, pose=Pose.from_array(pose),
                            action_units=th[AU] - self._au0, shape_units=th[SU].copy(),
                            points=pts,

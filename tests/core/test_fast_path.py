@@ -187,8 +187,8 @@ from service.core.model import ensure_model
 from service.core.tracker import Tracker
 from service.core.video import read_frames
 model = ensure_model()  # loading runs features.warm_up
-kernels = (features._frame_geometry, features._orientation_cells, features._sample,
-           sdm._cascade, face.read_out)
+kernels = (features._frame_geometry, features._orientation_cells, features._gradient_cells,
+           features._sample, sdm._cascade, face.read_out)
 before = [len(k.signatures) for k in kernels]
 tr = Tracker(model)
 for k, img in enumerate(read_frames(sys.argv[1], 3)):
