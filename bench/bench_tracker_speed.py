@@ -174,6 +174,20 @@ def profile(model, frames, jpgs, n_rounds: int = 3) -> dict[str, float]:
             maps[k], spec, frames_grey[k][1], head.points(model.geom, th)))
         corr = np.zeros(len(head.anchors))
         out["fit quality"] = timed(lambda k, th: model.quality.predict(phi, corr))
+    fine = getattr(model, "fine", None)
+    if fine is not None and head is not None:  # format 4: the fine frame and its refinement
+        from service.core.refine import fine_pass
+
+        fs = model.fine_spec
+        ff = {k: features.face_frame(greys[k], fs, th[:N_POSE]) for k, th in starts}
+        out["fine: face frame (grey image)"] = timed(lambda k, th: features.face_frame(
+            greys[k], fs, th[:N_POSE]))
+        out["fine: gradient maps"] = timed(lambda k, th: features.frame_maps(ff[k][0], fs))
+        fm = {k: features.frame_maps(ff[k][0], fs) for k, _ in starts}
+        out["fine: refinement on given maps"] = timed(lambda k, th: fine.refine(
+            fm[k], fs, ff[k][1], head.points(model.geom, th)))
+        out["fine: the whole pass"] = timed(lambda k, th: fine_pass(
+            fine, fs, model.fine_points, greys[k], 1, th, head.points(model.geom, th)))
     out["result (113 vertices, 68 read-out points)"] = timed(
         lambda k, th: tr._result(tr._status, k, th, 0.01, len(stages), 1.0))
     tr2 = Tracker(model, TrackerOptions(), calibration_in=tr.calibration())
