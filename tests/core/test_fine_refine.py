@@ -10,7 +10,6 @@ import cv2
 import numpy as np
 import pytest
 
-from service.core.annotations import iter_heldout
 from service.core.features import FrameSpec, frame_maps, gradient_maps, orientation_maps
 from service.core.model import load_model, save_model
 from service.core.tracker import Tracker
@@ -91,23 +90,20 @@ def test_decode_scale_keeps_the_fine_frames_resolution(fine_model, data_dir):
     assert tr.decode_scale() == 2
 
 
-def test_fine_refinement_brings_held_out_points_nearer(fine_model, data_dir):
+def test_fine_refinement_brings_held_out_points_nearer(fine_model, lfpw_test_faces):
     """On held-out faces (LFPW test: people no model saw), from the same detection box, the
     fine stage's points are nearer the markup than the first refinement's alone, on most
-    faces and on average; and the tracker runs it once per detection, not per candidate."""
-    from service.core.detect import box_iou, detect_cascade, landmark_box
-
+    faces and on average; and a detection runs it once, on the fit it keeps."""
     coarse = _without_fine(fine_model)
-    anns = [a for a in iter_heldout(data_dir) if a.source == "lfpw_test"][:40]
     fine_err, coarse_err = [], []
-    for a in anns:
-        img = cv2.imread(str(a.image_path))
-        tb = landmark_box(a.points)
-        box = max(detect_cascade(img), key=lambda b: box_iou(b, tb), default=None)
-        if box is None or box_iou(box, tb) < 0.3:
-            continue
+    for a, img, box in lfpw_test_faces:
         for m, out in ((fine_model, fine_err), (coarse, coarse_err)):
-            c = Tracker(m, finder=lambda im, ts, b=box: [b])._best_detection(img, 0)
+            tr = Tracker(m, finder=lambda im, ts, b=box: [b])
+            calls: list[int] = []
+            tr._fine = (lambda *args, calls=calls, fine=tr._fine:  # type: ignore[method-assign]
+                        calls.append(1) or fine(*args))
+            c = tr._best_detection(img, 0)
+            assert len(calls) == 1  # three start sizes, two passes each: one fine pass
             out.append(np.linalg.norm(c.landmarks - a.points, axis=1).mean() / a.iod)
     fine_err, coarse_err = np.array(fine_err), np.array(coarse_err)
     assert len(fine_err) >= 30

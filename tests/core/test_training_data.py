@@ -108,22 +108,15 @@ def test_refiner_learns_a_per_point_linear_map():
     assert rep["val_px_after"] < 0.1 * rep["val_px_before"]
 
 
-def test_model_refines_landmarks_and_estimates_their_error(model, data_dir):
+def test_model_refines_landmarks_and_estimates_their_error(model, lfpw_test_faces):
     """The built model's refinement and fit-quality estimate on held-out faces: the refined
     read-out is nearer the markup than the mesh's, and the estimate ranks the errors."""
-    from service.core.detect import box_iou, detect_cascade, landmark_box
     from service.core.tracker import Tracker, TrackerOptions
 
     if model.refiner is None:
         pytest.skip("model built without the landmark refinement")
-    anns = [a for a in iter_heldout(data_dir) if a.source == "lfpw_test"][:40]
     refined, plain, est = [], [], []
-    for a in anns:
-        img = cv2.imread(str(a.image_path))
-        tb = landmark_box(a.points)
-        box = max(detect_cascade(img), key=lambda b: box_iou(b, tb), default=None)
-        if box is None or box_iou(box, tb) < 0.3:
-            continue
+    for a, img, box in lfpw_test_faces:
         for opt, out in ((TrackerOptions(), refined), (TrackerOptions(refine_landmarks=False),
                                                         plain)):
             c = Tracker(model, opt, finder=lambda im, ts, b=box: [b])._best_detection(img, 0)
