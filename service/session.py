@@ -41,6 +41,8 @@ class SessionOptions:
         FAP numbers to code; ``None``: the encoder's default (the FAPs the tracker moves).
     calibration : mapping or None
         A saved person calibration from :meth:`TrackingSession.calibration`.
+    fine_landmarks : bool
+        Run the model's fine landmark refinement (``TrackerOptions.fine_landmarks``).
     """
 
     fps: float = 25.0
@@ -48,6 +50,7 @@ class SessionOptions:
     fap_quant: int | None = None
     fap_mask: tuple[int, ...] | None = None
     calibration: Mapping[str, Any] | None = None
+    fine_landmarks: bool = True
 
 
 @dataclass(frozen=True)
@@ -105,7 +108,8 @@ class TrackingSession:
 
         self.options = opts = options or SessionOptions()
         calibration = dict(opts.calibration) if opts.calibration else None
-        self._tracker = Tracker(model, TrackerOptions(), calibration)
+        self._tracker = Tracker(model, TrackerOptions(fine_landmarks=opts.fine_landmarks),
+                                calibration)
         enc: dict[str, Any] = {
             "frame_rate": max(1, round(opts.fps * 16)) / 16,  # the stream codes 1/16 fps
             "plane_start_codes": "intra",  # resume splices rely on the intra start codes

@@ -80,6 +80,11 @@ class TrackerOptions:
         Report the model's locally refined iBUG-68 points (``refine.py``) when it has a
         refinement; False reports the markup head's read-out of the mesh (the fit-quality
         estimate is the same either way).
+    fine_landmarks : bool
+        With ``refine_landmarks``, also run the model's fine refinement (a second face frame
+        at 1.5x the resolution, :func:`refine.fine_pass`) when it has one: 3.5-4.5 % lower
+        landmark error on held-out people for about 0.15 of a JPEG decode per frame
+        (BENCHMARKS.md, issue 10 session 7). The fit, the mesh and the pose do not use it.
     rigid_pitch : bool
         Report the head pitch of a rigid fit: the person's neutral face (its shape units,
         its resting action units) posed so that its eye corners and nose bridge and tip
@@ -112,6 +117,7 @@ class TrackerOptions:
     rotated_search_every: int = 3
     max_detect_side: int = 640
     refine_landmarks: bool = True
+    fine_landmarks: bool = True
     rigid_pitch: bool = False
     decouple_pitch: bool = False
 
@@ -347,7 +353,7 @@ class Tracker:
         if th is None or self._bad or self.options.mode == "paper":
             return 1
         ref = self.model.spec.ref_scale
-        if self.model.fine_spec is not None:
+        if self.model.fine_spec is not None and self.options.fine_landmarks:
             ref = max(ref, self.model.fine_spec.ref_scale)
         k = ref / float(th[5])
         return 2 if k * 1.1 < 0.75 else 1
@@ -500,7 +506,8 @@ class Tracker:
               lms: NDArray[np.float64]) -> NDArray[np.float64]:
         """``lms`` after the model's fine refinement (unchanged when it has none)."""
         m = self.model
-        if m.fine is None or m.fine_spec is None or m.fine_points is None:
+        if (m.fine is None or m.fine_spec is None or m.fine_points is None
+                or not self.options.fine_landmarks):
             return lms
         return fine_pass(m.fine, m.fine_spec, m.fine_points, image, scale, th, lms)[0]
 

@@ -482,7 +482,8 @@ class _Connection:
             self.settings.max_jpeg_scans,
             self.settings.reduced_decode,
         )
-        options = session_options(hello.fps, hello.fba, hello.calibration)
+        options = session_options(hello.fps, hello.fba, hello.calibration,
+                                  self.settings.fine_landmarks)
         o = hello.outputs
         reply = ReplyOptions(json_params=o.json_params, points=o.points, fap=o.fap, fba=o.fba,
                              landmarks=o.landmarks)
@@ -742,15 +743,20 @@ class _Connection:
 
 
 def session_options(
-    fps: float, fba: FbaOptions, calibration: dict[str, Any] | None
+    fps: float, fba: FbaOptions, calibration: dict[str, Any] | None,
+    fine_landmarks: bool = True,
 ) -> SessionOptions:
-    """Turn protocol options into a session's options (the one place that does)."""
+    """Turn protocol options into a session's options (the one place that does).
+
+    ``fine_landmarks`` is the server's setting (``FACETRACK_FINE_LANDMARKS``).
+    """
     return SessionOptions(
         fps=fps,
         intra_period=fba.intra_period,
         fap_quant=fba.fap_quant,
         fap_mask=tuple(fba.mask) if fba.mask is not None else None,
         calibration=calibration,
+        fine_landmarks=fine_landmarks,
     )
 
 
@@ -941,7 +947,8 @@ async def _open_upload(app: FastAPI, paths: list[Path], options: UploadOptions) 
         return _line({"type": "error", "code": "bad_upload", "message": str(exc)})
     fps = options.fps or video_fps or 25.0
     try:
-        header = await job.start(session_options(fps, options.fba, options.calibration))
+        header = await job.start(session_options(fps, options.fba, options.calibration,
+                                                 settings.fine_landmarks))
     except ValueError as exc:
         with contextlib.suppress(Exception):
             await asyncio.shield(job.close())

@@ -99,6 +99,10 @@ class WebSettings:
         While a session follows a large face in grey, decode its JPEG frames at half size
         (libjpeg's DCT scaling), standing in for the tracker's first pyramid level (default
         on: 15-17 % less decode + track per frame, the same accuracy; BENCHMARKS.md).
+    fine_landmarks : bool
+        Sessions run the model's fine landmark refinement (``TrackerOptions.fine_landmarks``):
+        3.5-4.5 % lower landmark error for about 0.15 of a JPEG decode per frame; off (``0``)
+        serves more sessions per core with the first refinement's points.
     protect_docs_metrics : bool
         ``/metrics``, ``/docs``, ``/redoc`` and ``/openapi.json`` need an API key too (when
         ``api_keys`` is set): ``X-API-Key``, ``Authorization: Bearer`` or HTTP Basic with the
@@ -149,6 +153,7 @@ class WebSettings:
     body_timeout_s: float = 30.0
     max_jpeg_scans: int = 16
     reduced_decode: bool = True
+    fine_landmarks: bool = True
     protect_docs_metrics: bool = False
     ws_send_buffer_bytes: int = 256 * 1024
     max_watchers: int = 256

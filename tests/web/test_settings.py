@@ -15,9 +15,11 @@ def test_settings_from_env():
         "FACETRACK_MODEL_PATH": "/tmp/m",
         "FACETRACK_IDLE_TIMEOUT_S": "2",
         "FACETRACK_COMPUTE": "process",
+        "FACETRACK_FINE_LANDMARKS": "0",
         "OTHER": "x",
     })  # fmt: skip
     assert s.api_keys == frozenset({"a", "b"}) and s.max_sessions == 3 and s.max_fps == 12.5
+    assert s.fine_landmarks is False and WebSettings().fine_landmarks is True
     assert s.model_path == Path("/tmp/m") and s.idle_timeout_s == 2.0
     assert s.compute == "process"
     assert settings_from_env({}) == WebSettings()

@@ -438,3 +438,30 @@ def test_reduced_decode_setting_tracks_the_same_face(app_factory, clip_frames):
         pa, pb = a["pose"], b["pose"]
         assert abs(pa["tx"] - pb["tx"]) < 1.5 and abs(pa["ty"] - pb["ty"]) < 1.5, (pa, pb)
         assert abs(pa["scale"] / pb["scale"] - 1) < 0.02
+
+
+def test_fine_landmarks_setting(app_factory, clip_frames):
+    """FACETRACK_FINE_LANDMARKS (default on) against off: the same fit (pose), other landmarks
+    (the fine refinement's), a correction's size apart."""
+    import cv2
+
+    big = [cv2.imencode(".jpg", cv2.resize(f, (640, 480)))[1].tobytes() for f in clip_frames[:8]]
+
+    def run(**kw):
+        with TestClient(app_factory(**kw)) as c, c.websocket_connect(URL) as ws:
+            ws.send_text(hello(outputs={"json": True, "landmarks": True}))
+            ws.receive_json()
+            ws.receive_bytes()
+            for i, jpg in enumerate(big):
+                ws.send_bytes(frame(i, i * 40, jpg))
+            return [recv_reply(ws)[0] for _ in big]
+
+    on, off = run(), run(fine_landmarks=False)
+    moved = []
+    for a, b in zip(on, off, strict=True):
+        assert a["status"] == b["status"] == "tracking"
+        assert a["pose"] == b["pose"]
+        la, lb = np.array(a["landmarks"]), np.array(b["landmarks"])
+        iod = np.linalg.norm(la[36] - la[45])
+        moved.append(np.linalg.norm(la - lb, axis=1).mean() / iod)
+    assert 0 < np.mean(moved) < 0.05, moved
