@@ -171,7 +171,7 @@ def profile(model, frames, jpgs, n_rounds: int = 3) -> dict[str, float]:
         out["fit quality"] = timed(lambda k, th: model.quality.predict(phi))
     else:  # the format-3 model: iBUG-68 refinement on the last frame, then the quality
         out["landmark refinement"] = timed(lambda k, th: refiner.refine(
-            maps[k], spec, frames_grey[k][1], head.points(model.geom, th)))
+            maps[k], spec, frames_grey[k][1], head.points(model.geom, th), float(th[1])))
         corr = np.zeros(len(head.anchors))
         out["fit quality"] = timed(lambda k, th: model.quality.predict(phi, corr))
     fine = getattr(model, "fine", None)
@@ -185,7 +185,7 @@ def profile(model, frames, jpgs, n_rounds: int = 3) -> dict[str, float]:
         out["fine: gradient maps"] = timed(lambda k, th: features.frame_maps(ff[k][0], fs))
         fm = {k: features.frame_maps(ff[k][0], fs) for k, _ in starts}
         out["fine: refinement on given maps"] = timed(lambda k, th: fine.refine(
-            fm[k], fs, ff[k][1], head.points(model.geom, th)))
+            fm[k], fs, ff[k][1], head.points(model.geom, th), float(th[1])))
         out["fine: the whole pass"] = timed(lambda k, th: fine_pass(
             fine, fs, model.fine_points, greys[k], 1, th, head.points(model.geom, th)))
     out["result (113 vertices, 68 read-out points)"] = timed(

@@ -202,6 +202,8 @@ class BuildOptions:
     #: the second, finer refinement's own face frame (None: no second refinement)
     fine_spec: FrameSpec | None = FINE_SPEC
     fine_points: tuple[int, ...] = FINE_POINTS  # the iBUG-68 points the fine stage corrects
+    #: both refinements also get maps per range of the fitted yaw (radians), blended
+    refine_yaw_edges: tuple[float, ...] = (-0.2, 0.2)
     #: training crops' pixels per model unit (the data's faces go up to ~100: the fine frame's
     #: 75 needs crops that have it; the cascade frame's 50 is cut from them by pyrDown)
     crop_scale: tuple[float, float] = (28.0, 110.0)
@@ -355,16 +357,18 @@ def build_model(
     head = heads.get("ibug68")
     if options.refine and head is not None:
         refiner, refine_report, pos = _train_refiner(crops, geom, options.spec, head, samples,
-                                                     rng)
+                                                     rng, options.refine_yaw_edges)
         say(f"landmark refinement: alpha {refine_report['alpha']}, val "
-            f"{refine_report['val_px_before']:.2f} -> {refine_report['val_px_after']:.2f} px")
+            f"{refine_report['val_px_before']:.2f} -> {refine_report['val_px_after']:.2f} px"
+            f"{_banks_note(refine_report)}")
         if options.fine_spec is not None:
             fine, fine_report = _train_fine(greys, crops, geom, options.spec, options.fine_spec,
                                             head, refiner, samples, pos,
-                                            np.asarray(options.fine_points, np.int64))
+                                            np.asarray(options.fine_points, np.int64),
+                                            options.refine_yaw_edges)
             say(f"fine refinement: alpha {fine_report['alpha']}, val "
-                f"{fine_report['val_px_before']:.2f} -> {fine_report['val_px_after']:.2f} px "
-                f"(its frame's pixels)")
+                f"{fine_report['val_px_before']:.2f} -> {fine_report['val_px_after']:.2f} px"
+                f"{_banks_note(fine_report)} (its frame's pixels)")
         quality, threshold, q_report = _train_quality_markup(
             greys, crops, geom, options.spec, landmarks, stages, x_final, samples, pos, su_mean,
             rng, head, refiner)
@@ -428,6 +432,12 @@ def build_model(
     )
 
 
+def _banks_note(report: dict) -> str:
+    if "val_px_after_banks" not in report:
+        return ""
+    return f" (per yaw range: {report['val_px_after_banks']:.2f} px)"
+
+
 def _expression_crops(crops, geom, au_fits, fraction, rng):
     """Re-render a share of the crops with changed action units and the same pose.
 
@@ -477,10 +487,10 @@ def _readout(head, geom, theta, frame, spec, refiner=None):
     if refiner is None:
         return p, None
     maps, aff = frame
-    return refiner.refine(maps, spec, aff, p)
+    return refiner.refine(maps, spec, aff, p, float(theta[1]))
 
 
-def _train_refiner(crops, geom, spec, head, samples, rng):
+def _train_refiner(crops, geom, spec, head, samples, rng, yaw_edges=()):
     """Train the landmark refinement on the cascade's final training samples (iBUG crops)."""
     from .features import sample_descriptors
     from .refine import train_refiner
@@ -498,11 +508,13 @@ def _train_refiner(crops, geom, spec, head, samples, rng):
         pf = p @ lin.T + aff[:, 2]
         desc[r] = sample_descriptors(maps, spec, pf)
         target[r] = (c.points @ lin.T + aff[:, 2]) - pf
-    refiner, report = train_refiner(desc, target, samples["is_val"][idx])
+    refiner, report = train_refiner(desc, target, samples["is_val"][idx],
+                                    yaw=samples["theta"][idx][:, 1], yaw_edges=yaw_edges)
     return refiner, report, idx
 
 
-def _train_fine(greys, crops, geom, spec, fine_spec, head, refiner, samples, idx, points):
+def _train_fine(greys, crops, geom, spec, fine_spec, head, refiner, samples, idx, points,
+                yaw_edges=()):
     """Train the fine refinement on the first refinement's output, same samples.
 
     Each sample's own face frame at ``fine_spec`` is cut from its crop at the sample's final
@@ -519,14 +531,15 @@ def _train_fine(greys, crops, geom, spec, fine_spec, head, refiner, samples, idx
         c = crops[i]
         th = samples["theta"][j]
         maps, aff = samples["frames"][j]
-        p1 = refiner.refine(maps, spec, aff, head.points(geom, th))[0][points]
+        p1 = refiner.refine(maps, spec, aff, head.points(geom, th), float(th[1]))[0][points]
         frame, aff2 = face_frame(greys[i], fine_spec, th[:6])
         maps2 = frame_maps(frame, fine_spec)
         lin = aff2[:, :2]
         pf = p1 @ lin.T + aff2[:, 2]
         desc[r] = sample_descriptors(maps2, fine_spec, pf)
         target[r] = (c.points[points] @ lin.T + aff2[:, 2]) - pf
-    return train_refiner(desc, target, samples["is_val"][idx], alphas=(0.03, 0.1, 0.3, 1.0, 3.0))
+    return train_refiner(desc, target, samples["is_val"][idx], alphas=(0.03, 0.1, 0.3, 1.0, 3.0),
+                         yaw=samples["theta"][idx][:, 1], yaw_edges=yaw_edges)
 
 
 def _markup_error(points, crop) -> float:
@@ -657,15 +670,11 @@ def save_model(model: ActiveModel, path: Path) -> None:
         "q_w": model.quality.weights,
     }
     if model.refiner is not None:
-        arrays["refine_mu"] = model.refiner.mu
-        arrays["refine_w"] = model.refiner.weights
-        arrays["refine_b"] = model.refiner.bias
+        arrays.update(_refiner_arrays("refine", model.refiner))
     if model.fine is not None:
         if model.fine_spec is None or model.fine_points is None:
             raise ValueError("a fine refinement needs its frame spec and points")
-        arrays["fine_mu"] = model.fine.mu
-        arrays["fine_w"] = model.fine.weights
-        arrays["fine_b"] = model.fine.bias
+        arrays.update(_refiner_arrays("fine", model.fine))
         arrays["fine_points"] = model.fine_points
     if model.pitch_au is not None:
         arrays["pitch_au"] = model.pitch_au
@@ -686,6 +695,8 @@ def save_model(model: ActiveModel, path: Path) -> None:
         "q_extra": model.quality.n_extra,
         "refine_alpha": None if model.refiner is None else model.refiner.alpha,
         "fine_alpha": None if model.fine is None else model.fine.alpha,
+        "refine_banks": _bank_header(model.refiner),
+        "fine_banks": _bank_header(model.fine),
         "fine_spec": None if model.fine_spec is None else model.fine_spec.__dict__,
         "error_threshold": model.error_threshold,
         "info": model.info,
@@ -702,6 +713,30 @@ def save_model(model: ActiveModel, path: Path) -> None:
     tmp = path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, **arrays)
     tmp.replace(path)
+
+
+def _refiner_arrays(name: str, r: LandmarkRefiner) -> dict[str, NDArray]:
+    out = {f"{name}_mu": r.mu, f"{name}_w": r.weights, f"{name}_b": r.bias}
+    for k, bank in enumerate(r.banks):
+        out.update({f"{name}_bank{k}_mu": bank.mu, f"{name}_bank{k}_w": bank.weights,
+                    f"{name}_bank{k}_b": bank.bias})
+    return out
+
+
+def _bank_header(r: LandmarkRefiner | None) -> dict | None:
+    if r is None or not r.banks:
+        return None
+    return {"centres": list(r.centres), "alphas": [b.alpha for b in r.banks]}
+
+
+def _load_refiner(name: str, a: dict, header: dict) -> LandmarkRefiner:
+    banks = header.get(f"{name}_banks")
+    kept = () if not banks else tuple(
+        LandmarkRefiner(a[f"{name}_bank{k}_mu"], a[f"{name}_bank{k}_w"], a[f"{name}_bank{k}_b"],
+                        alpha) for k, alpha in enumerate(banks["alphas"]))
+    return LandmarkRefiner(a[f"{name}_mu"], a[f"{name}_w"], a[f"{name}_b"],
+                           header[f"{name}_alpha"], kept,
+                           tuple(banks["centres"]) if banks else ())
 
 
 #: Older formats :func:`load_model` can still read with ``accept_older`` (benchmarks that
@@ -755,11 +790,10 @@ def load_model(path: Path, *, with_skin: bool = True, accept_older: bool = False
              for n in header.get("heads", [])}
     refiner = None
     if "refine_w" in a:
-        refiner = LandmarkRefiner(a["refine_mu"], a["refine_w"], a["refine_b"],
-                                  header["refine_alpha"])
+        refiner = _load_refiner("refine", a, header)
     fine = fine_spec = fine_points = None
     if "fine_w" in a:
-        fine = LandmarkRefiner(a["fine_mu"], a["fine_w"], a["fine_b"], header["fine_alpha"])
+        fine = _load_refiner("fine", a, header)
         fine_spec = FrameSpec(**header["fine_spec"])
         fine_points = a["fine_points"] if "fine_points" in a else _ro(np.arange(68))
     warm_up()  # compile (or load the cached) feature kernels now, not on the first frame

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -28,35 +28,67 @@ __all__ = ["LandmarkRefiner", "fine_pass", "refine_tail", "train_refiner"]
 
 @dataclass(frozen=True)
 class LandmarkRefiner:
-    """Per-point ridge maps ``(P, D, 2)`` from a point's descriptor to its frame correction."""
+    """Per-point ridge maps ``(P, D, 2)`` from a point's descriptor to its frame correction.
+
+    With ``banks``, maps of their own for head yaw ranges (trained on the samples of each
+    range, ``centres`` their median yaws, radians, increasing): a refinement at yaw ``y``
+    blends the corrections of the two banks whose centres bracket ``y``, linearly (the
+    nearest one alone outside them), so the points move continuously as the head turns. The
+    refiner's own maps (all yaws) serve where no yaw is given.
+    """
 
     mu: NDArray[np.float32]  # (P, D)
     weights: NDArray[np.float32]  # (P, D, 2)
     bias: NDArray[np.float32]  # (P, 2)
     alpha: float
+    banks: tuple[LandmarkRefiner, ...] = ()
+    centres: tuple[float, ...] = ()
+
+    def _maps_at(self, yaw: float | None
+                 ) -> tuple[LandmarkRefiner, LandmarkRefiner, float]:
+        """The two refiners to blend at ``yaw`` and the second one's share."""
+        if not self.banks or yaw is None or not math.isfinite(yaw):
+            return self, self, 0.0
+        c = self.centres
+        if yaw <= c[0]:
+            return self.banks[0], self.banks[0], 0.0
+        for k in range(1, len(c)):
+            if yaw <= c[k]:
+                return self.banks[k - 1], self.banks[k], (yaw - c[k - 1]) / (c[k] - c[k - 1])
+        return self.banks[-1], self.banks[-1], 0.0
 
     @cached_property
     def offset(self) -> NDArray[np.float32]:
         """``bias - mu @ W`` per point: the map as ``d @ W + offset``."""
         return (self.bias - np.einsum("pd,pdc->pc", self.mu, self.weights)).astype(np.float32)
 
-    def frame_delta(self, desc: NDArray[np.float32]) -> NDArray[np.float32]:
-        """Corrections ``(P, 2)`` (frame pixels) for descriptors ``(P, D)``."""
-        return _products(np.ascontiguousarray(desc, dtype=np.float32), self.weights, self.offset)
+    def frame_delta(self, desc: NDArray[np.float32], yaw: float | None = None
+                    ) -> NDArray[np.float32]:
+        """Corrections ``(P, 2)`` (frame pixels) for descriptors ``(P, D)`` (at ``yaw``)."""
+        a, b, t = self._maps_at(yaw)
+        d = np.ascontiguousarray(desc, dtype=np.float32)
+        out = _products(d, a.weights, a.offset)
+        if t > 0.0:
+            out = (1.0 - np.float32(t)) * out + np.float32(t) * _products(d, b.weights, b.offset)
+        return out
 
     def refine(self, maps: NDArray, spec: FrameSpec, affine: NDArray[np.float64],
-               points: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float32]]:
+               points: NDArray[np.float64], yaw: float | None = None
+               ) -> tuple[NDArray[np.float64], NDArray[np.float32]]:
         """The image points ``(P, 2)`` refined on ``maps``; also the corrections' lengths.
 
         ``maps`` and ``affine`` are the face frame's (image -> frame); the lengths ``(P,)``
-        are those of the frame-pixel corrections (the fit-quality estimate's extra inputs).
-        One compiled call (:func:`_refine_kernel`), in training and per frame alike.
+        are those of the frame-pixel corrections (the fit-quality estimate's extra inputs);
+        ``yaw`` (radians, the fit's) picks the banks. One compiled call
+        (:func:`_refine_kernel`), in training and per frame alike.
         """
+        a, b, t = self._maps_at(yaw)
         m = maps if maps.dtype == np.float32 else maps.astype(np.float32)
         return _refine_kernel(np.ascontiguousarray(m), affine,
                               np.ascontiguousarray(points, dtype=np.float64),
                               spec.cell_offsets_first, spec.cell, spec.grid,
-                              np.float32(spec.clip), self.weights, self.offset)
+                              np.float32(spec.clip), a.weights, a.offset, b.weights, b.offset,
+                              np.float32(t))
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})
@@ -81,8 +113,12 @@ def _products(desc, weights, offset):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _refine_kernel(maps, affine, points, first_offset, cell, grid, clip, weights, offset):
-    """:meth:`LandmarkRefiner.refine` in one call: refined points and frame corrections."""
+def _refine_kernel(maps, affine, points, first_offset, cell, grid, clip, weights, offset,
+                   weights_b, offset_b, t):
+    """:meth:`LandmarkRefiner.refine` in one call: refined points and frame corrections.
+
+    The corrections are ``weights``' blended with a share ``t`` of ``weights_b``'s.
+    """
     n_pts = points.shape[0]
     a, b, c, d = affine[0, 0], affine[0, 1], affine[1, 0], affine[1, 1]
     pf = np.empty((n_pts, 2))
@@ -92,6 +128,12 @@ def _refine_kernel(maps, affine, points, first_offset, cell, grid, clip, weights
         pf[p, 1] = c * x + d * y + affine[1, 2]
     desc = _sample(maps, pf, first_offset, cell, grid, clip)
     df = _products(desc, weights, offset)
+    if t > 0.0:
+        df_b = _products(desc, weights_b, offset_b)
+        one = np.float32(1.0)
+        for p in range(n_pts):
+            df[p, 0] = (one - t) * df[p, 0] + t * df_b[p, 0]
+            df[p, 1] = (one - t) * df[p, 1] + t * df_b[p, 1]
     det = a * d - b * c
     out = np.empty((n_pts, 2))
     lengths = np.empty(n_pts, np.float32)
@@ -114,7 +156,7 @@ def refine_tail(refiner: LandmarkRefiner, maps: NDArray, spec: FrameSpec,
     """
     verts, pts, lms0 = read_out(theta, geom._flat_mean, geom._flat_basis,  # type: ignore
                                 head.anchors, head.offsets)  # type: ignore[attr-defined]
-    lms, lengths = refiner.refine(maps, spec, affine, lms0)
+    lms, lengths = refiner.refine(maps, spec, affine, lms0, float(theta[1]))
     return verts, pts, lms0, lms, lengths
 
 
@@ -129,10 +171,11 @@ def fine_pass(fine: LandmarkRefiner, spec: FrameSpec, which: NDArray[np.int64], 
     """
     frame, affine = face_frame_scaled(image, spec, theta[:6], image_scale)
     maps = frame_maps(frame, spec)
+    yaw = float(theta[1])
     if len(which) == len(points):  # all of them (the default): no copies
-        return fine.refine(maps, spec, affine, points)
+        return fine.refine(maps, spec, affine, points, yaw)
     out = points.copy()
-    out[which], lengths = fine.refine(maps, spec, affine, points[which])
+    out[which], lengths = fine.refine(maps, spec, affine, points[which], yaw)
     return out, lengths
 
 
@@ -141,8 +184,15 @@ def train_refiner(
     target: NDArray[np.float64],
     is_val: NDArray[np.bool_],
     alphas: Sequence[float] = (0.1, 0.3, 1.0, 3.0, 10.0),
+    yaw: NDArray[np.float64] | None = None,
+    yaw_edges: Sequence[float] = (),
 ) -> tuple[LandmarkRefiner, dict]:
     """Per-point ridge regressions; one strength for all points, chosen on held-out people.
+
+    With ``yaw`` (each sample's fitted yaw) and ``yaw_edges``, also a bank per yaw range
+    (:class:`LandmarkRefiner`), each trained the same way on its range's samples; the report
+    then holds the validation error of the banks, blended as per frame
+    (``val_px_after_banks``) next to that of the one map for all (``val_px_after``).
 
     Parameters
     ----------
@@ -174,20 +224,66 @@ def train_refiner(
         return LandmarkRefiner(m.astype(np.float32), w.astype(np.float32),
                                ym.astype(np.float32), alpha)
 
+    def fit_rows(rows: NDArray[np.bool_]) -> tuple[LandmarkRefiner, LandmarkRefiner, dict]:
+        """One map for ``rows``, its strength chosen on their validation people.
+
+        Returns the map fitted on the training people (scored), the one refitted on all of
+        ``rows`` (kept) and the report.
+        """
+        val = rows & is_val
+        best = None
+        scores = {}
+        mom_tr = moments(rows & tr)
+        for a in alphas:
+            r = fit(mom_tr, a)
+            pred = np.einsum("npd,pdc->npc", desc[val], r.weights) + r.offset
+            e = float(np.linalg.norm(target[val] - pred, axis=2).mean())
+            scores[a] = e
+            if best is None or e < best[0]:
+                best = (e, a, r)
+        assert best is not None
+        final = fit(moments(rows), best[1])
+        for arr in (final.mu, final.weights, final.bias):
+            arr.setflags(write=False)
+        return best[2], final, {"alpha": best[1], "val_px_after": best[0],
+                                "val_px_by_alpha": {str(k): v for k, v in scores.items()}}
+
     base = float(np.linalg.norm(target[is_val], axis=2).mean())
-    best = None
-    scores = {}
-    mom_tr = moments(tr)
-    for a in alphas:
-        r = fit(mom_tr, a)
-        pred = np.einsum("npd,pdc->npc", desc[is_val], r.weights) + r.offset
-        e = float(np.linalg.norm(target[is_val] - pred, axis=2).mean())
-        scores[a] = e
-        if best is None or e < best[0]:
-            best = (e, a)
-    assert best is not None
-    final = fit(moments(np.ones(n, bool)), best[1])
-    for arr in (final.mu, final.weights, final.bias):
-        arr.setflags(write=False)
-    return final, {"alpha": best[1], "val_px_before": base, "val_px_after": best[0],
-                   "val_px_by_alpha": {str(k): v for k, v in scores.items()}}
+    one, final, rep = fit_rows(np.ones(n, bool))
+    report = {"alpha": rep["alpha"], "val_px_before": base, "val_px_after": rep["val_px_after"],
+              "val_px_by_alpha": rep["val_px_by_alpha"]}
+    if yaw is None or not len(yaw_edges):
+        return final, report
+    bins = np.digitize(yaw, yaw_edges)
+    scored, kept, centres = [], [], []
+    for k in range(len(yaw_edges) + 1):
+        rows = bins == k
+        if (rows & tr).sum() < 10 * d or (rows & is_val).sum() < 10:
+            raise ValueError(f"train_refiner: too few samples for yaw bank {k}")
+        a, b, r = fit_rows(rows)
+        scored.append(a)
+        kept.append(b)
+        centres.append(float(np.median(yaw[rows])))
+        report[f"bank{k}"] = {"n": int(rows.sum()), "centre": centres[-1], **r}
+    # per point, the banks or the one map, whichever does better on the validation people
+    vi = np.flatnonzero(is_val)
+    probe = replace(one, banks=tuple(scored), centres=tuple(centres))
+    e_one = np.stack([np.linalg.norm(target[i] - one.frame_delta(desc[i]), axis=1) for i in vi])
+    e_banks = np.stack([np.linalg.norm(target[i] - probe.frame_delta(desc[i], float(yaw[i])),
+                                       axis=1) for i in vi])
+    use = e_banks.mean(0) < e_one.mean(0)  # (P,)
+    report["val_px_after_banks"] = float(np.where(use, e_banks.mean(0), e_one.mean(0)).mean())
+    report["banked_points"] = [int(k) for k in np.flatnonzero(use)]
+    report["yaw_edges"] = [float(v) for v in yaw_edges]
+    if not use.any():
+        return final, report
+
+    def keep(bank: LandmarkRefiner) -> LandmarkRefiner:
+        arrs = [np.where(use[:, None], b, f) for b, f in ((bank.mu, final.mu),
+                                                          (bank.bias, final.bias))]
+        w = np.where(use[:, None, None], bank.weights, final.weights)
+        for arr in (*arrs, w):
+            arr.setflags(write=False)
+        return LandmarkRefiner(arrs[0], w, arrs[1], bank.alpha)
+
+    return replace(final, banks=tuple(keep(b) for b in kept), centres=tuple(centres)), report

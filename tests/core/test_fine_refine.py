@@ -73,9 +73,12 @@ def test_the_fine_refinement_is_stored_and_loaded(fine_model, tmp_path):
     back = load_model(path, with_skin=False)
     assert back.fine_spec == fine_model.fine_spec
     np.testing.assert_array_equal(back.fine_points, fine_model.fine_points)
-    for name in ("mu", "weights", "bias"):
-        np.testing.assert_array_equal(getattr(back.fine, name), getattr(fine_model.fine, name))
-    assert back.fine.alpha == fine_model.fine.alpha
+    for got, want in ((back.fine, fine_model.fine), (back.refiner, fine_model.refiner)):
+        assert got.alpha == want.alpha and got.centres == want.centres
+        assert len(got.banks) == len(want.banks)
+        for g, w in zip((got, *got.banks), (want, *want.banks), strict=True):
+            for name in ("mu", "weights", "bias"):
+                np.testing.assert_array_equal(getattr(g, name), getattr(w, name))
 
 
 def test_decode_scale_keeps_the_fine_frames_resolution(fine_model, data_dir):

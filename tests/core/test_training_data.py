@@ -128,3 +128,30 @@ def test_model_refines_landmarks_and_estimates_their_error(model, lfpw_test_face
     assert np.mean(refined) < 0.97 * np.mean(plain)
     rank = np.corrcoef(np.argsort(np.argsort(est)), np.argsort(np.argsort(refined)))[0, 1]
     assert rank > 0.3, rank
+
+
+def test_refiner_banks_per_yaw_range_blend_continuously():
+    """Two yaw ranges with different true maps: the banks learn each, the one map for all
+    cannot, and between the banks' centres the corrections move linearly."""
+    rng = np.random.default_rng(1)
+    n, p, d = 2000, 3, 8
+    desc = rng.normal(size=(n, p, d)).astype(np.float32)
+    yaw = rng.uniform(-0.6, 0.6, n)
+    w_left, w_right = rng.normal(size=(p, d, 2)), rng.normal(size=(p, d, 2))
+    target = np.where((yaw < 0)[:, None, None], np.einsum("npd,pdc->npc", desc, w_left),
+                      np.einsum("npd,pdc->npc", desc, w_right))
+    target += 0.02 * rng.normal(size=target.shape)
+    ref, rep = train_refiner(desc, target, np.arange(n) % 5 == 0, alphas=(1e-3, 1e-2),
+                             yaw=yaw, yaw_edges=(0.0,))
+    assert len(ref.banks) == 2 and ref.centres[0] < 0 < ref.centres[1]
+    assert rep["val_px_after_banks"] < 0.3 * rep["val_px_after"]  # the banks fit, one cannot
+    x = desc[0]
+    left, right = ref.frame_delta(x, -0.6), ref.frame_delta(x, 0.6)
+    np.testing.assert_allclose(left, np.einsum("pd,pdc->pc", x, w_left), atol=0.05)
+    np.testing.assert_allclose(right, np.einsum("pd,pdc->pc", x, w_right), atol=0.05)
+    mid = 0.5 * (ref.centres[0] + ref.centres[1])
+    np.testing.assert_allclose(ref.frame_delta(x, mid), 0.5 * (left + right), atol=1e-5)
+    np.testing.assert_array_equal(ref.frame_delta(x, ref.centres[0]), left)
+    np.testing.assert_array_equal(ref.frame_delta(x), ref.frame_delta(x, None))  # no yaw
+    with pytest.raises(ValueError):  # a range without samples
+        train_refiner(desc, target, np.arange(n) % 5 == 0, yaw=yaw, yaw_edges=(0.0, 5.0))
