@@ -80,7 +80,7 @@ def run_clip(model, jpegs: list[bytes], options: TrackerOptions) -> dict:
             "diff_max": float(d.max()), **med}  # fmt: skip
 
 
-def synth(model, n_seq: int) -> dict:
+def synth(model, n_seq: int, options: TrackerOptions) -> dict:
     from service.core.adaptations import fit_dataset
     from service.core.annotations import iter_heldout
     from service.core.synth import synthetic_sequence
@@ -93,7 +93,7 @@ def synth(model, n_seq: int) -> dict:
     err = {"full": [], "half": []}
     for si, ad in enumerate(accepted[:n_seq]):
         img = cv2.imread(str(ad.ann.image_path), cv2.IMREAD_COLOR)
-        a, b = Tracker(model), Tracker(model)
+        a, b = Tracker(model, options), Tracker(model, options)
         for fr in synthetic_sequence(img, ad.ann.points, ad.theta,
                                      np.random.default_rng(1000 + si), iod_px=110.0):
             jpg = cv2.imencode(".jpg", fr.image, [cv2.IMWRITE_JPEG_QUALITY, 85])[1]
@@ -143,7 +143,7 @@ def main() -> int:
               f"| {r['half']:.0f} + {r['track_half']:.0f} | {r['track_full'] / r['bgr']:.2f} "
               f"| {r['track_half'] / r['bgr']:.2f} | {half / full:.2f} |", flush=True)
     if args.synth:
-        s = synth(model, args.synth)
+        s = synth(model, args.synth, TrackerOptions(fine_landmarks=not args.no_fine))
         print(f"\nsynthetic sequences ({args.synth} x 150 frames, IOD 110 px), error / IOD:")
         for k, v in s.items():
             print(f"  {k}: mean {v['mean']:.4f} median {v['median']:.4f} "
