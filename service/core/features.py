@@ -702,7 +702,8 @@ def warm_up(spec: FrameSpec | None = None) -> None:
     """Compile (first run on a machine, a few seconds) or load the cached kernels now.
 
     Every per-frame kernel: these of the features (the face frame's geometry, orientations,
-    sampling), the compiled cascade (``sdm``) and the read-out (``face.read_out``), called
+    gradient sums, sampling), the compiled cascade (``sdm``), the read-out
+    (``face.read_out``) and the landmark refinements (``refine._refine_kernel``), called
     with arrays typed as a loaded model's (read-only weights and geometry), so the first
     frame of a session does not compile or load any.
     """
@@ -710,8 +711,8 @@ def warm_up(spec: FrameSpec | None = None) -> None:
     face_frame(np.zeros((64, 64), np.uint8), spec, np.array([0.0, 0.0, 0.0, 32.0, 32.0, 20.0]))
     maps = orientation_maps(np.zeros((spec.size, spec.size), np.float32), spec)
     sample_descriptors(maps, spec, np.full((1, 2), spec.size / 2.0))
-    gradient_maps(np.zeros((spec.size, spec.size), np.float32), spec)
-    from . import face, sdm  # here, not at import: they import this module
+    gmaps = gradient_maps(np.zeros((spec.size, spec.size), np.float32), spec)
+    from . import face, refine, sdm  # here, not at import: they import this module
 
     def ro(a: NDArray) -> NDArray:
         a = np.ascontiguousarray(a)
@@ -728,3 +729,9 @@ def warm_up(spec: FrameSpec | None = None) -> None:
                  spec.grid, np.float32(spec.clip), 0, 0)
     face.read_out(th, ro(np.zeros(3 * k)), ro(np.zeros((3 * k, n_par - 6))),
                   ro(np.zeros(1, np.int64)), ro(np.zeros((1, 3))))
+    for m in (maps, gmaps):  # both refinements, blending two banks (one signature)
+        w = ro(np.zeros((1, spec.grid * spec.grid * m.shape[2], 2), np.float32))
+        off = np.zeros((1, 2), np.float32)
+        refine._refine_kernel(m, np.eye(2, 3), np.full((1, 2), spec.size / 2.0),
+                              spec.cell_offsets_first, spec.cell, spec.grid,
+                              np.float32(spec.clip), w, off, w, off, np.float32(0.5))

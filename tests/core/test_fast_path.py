@@ -182,13 +182,13 @@ def test_warm_up_compiles_what_the_first_frame_calls(model, data_dir):
 
     code = """
 import cv2, sys
-from service.core import face, features, sdm
+from service.core import face, features, refine, sdm
 from service.core.model import ensure_model
 from service.core.tracker import Tracker
 from service.core.video import read_frames
 model = ensure_model()  # loading runs features.warm_up
 kernels = (features._frame_geometry, features._orientation_cells, features._gradient_cells,
-           features._sample, sdm._cascade, face.read_out)
+           features._sample, sdm._cascade, face.read_out, refine._refine_kernel)
 before = [len(k.signatures) for k in kernels]
 tr = Tracker(model)
 for k, img in enumerate(read_frames(sys.argv[1], 3)):
