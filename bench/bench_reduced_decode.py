@@ -126,6 +126,7 @@ def main() -> int:
     args = ap.parse_args()
     cv2.setNumThreads(1)
     model = load_model(args.model, accept_older=True) if args.model else ensure_model()
+    options = TrackerOptions(fine_landmarks=not args.no_fine)
     print(f"load {os.getloadavg()[0]:.2f}")
     print("| clip | frames | at half size | landmark diff / IOD mean | max | BGR decode us "
           "| full: decode grey + track us | half: decode + track us | track / BGR decode, "
@@ -135,15 +136,14 @@ def main() -> int:
         path = settings.data_dir() / rel
         if not path.is_file():
             continue
-        r = run_clip(model, clip(path, args.frames), TrackerOptions(
-            fine_landmarks=not args.no_fine))
+        r = run_clip(model, clip(path, args.frames), options)
         full, half = r["grey"] + r["track_full"], r["half"] + r["track_half"]
         print(f"| {path.name} | {r['frames']} | {r['n_half']} | {r['diff_mean']:.4f} "
               f"| {r['diff_max']:.4f} | {r['bgr']:.0f} | {r['grey']:.0f} + {r['track_full']:.0f} "
               f"| {r['half']:.0f} + {r['track_half']:.0f} | {r['track_full'] / r['bgr']:.2f} "
               f"| {r['track_half'] / r['bgr']:.2f} | {half / full:.2f} |", flush=True)
     if args.synth:
-        s = synth(model, args.synth, TrackerOptions(fine_landmarks=not args.no_fine))
+        s = synth(model, args.synth, options)
         print(f"\nsynthetic sequences ({args.synth} x 150 frames, IOD 110 px), error / IOD:")
         for k, v in s.items():
             print(f"  {k}: mean {v['mean']:.4f} median {v['median']:.4f} "

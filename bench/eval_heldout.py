@@ -35,7 +35,6 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -380,12 +379,12 @@ def main(argv=None) -> int:
         name, path = spec.split("=", 1)
         path, _, flag = path.partition(":")
         m = load_model(Path(path), accept_older=True)
-        # ablations of the same model: norefine reports the unrefined read-out, nocal never
-        # calibrates the person's shape units (they are fitted afresh on every frame)
+        # ablations of the same model: norefine reports the unrefined read-out, nofine the
+        # read-out without the fine refinement, nocal never calibrates the person's shape
+        # units (they are fitted afresh on every frame)
         flags = set(flag.split(",")) if flag else set()
-        if "nofine" in flags:  # the same model without its fine refinement
-            m = replace(m, fine=None, fine_spec=None, fine_points=None)
         models[name] = (m, TrackerOptions(refine_landmarks="norefine" not in flags,
+                                          fine_landmarks="nofine" not in flags,
                                           calibration_frames=0 if "nocal" in flags else
                                           TrackerOptions().calibration_frames))
     anns = list(iter_heldout(settings.data_dir()))

@@ -13,7 +13,6 @@ sequence, so each person's constant pitch bias does not count) gives one coeffic
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -57,22 +56,21 @@ def learn_pitch_coupling(model, stills: Sequence, *, rng: np.random.Generator,
     """
     from .synth import expression_sequence
     from .tracker import Tracker, TrackerOptions
+    from .types import TrackStatus
 
-    bare = replace(model, pitch_au=None)
     devs, aus = [], []
-    n_seq = 0
     for si, ad in enumerate(stills):
         img = cv2.imread(str(ad.ann.image_path), cv2.IMREAD_COLOR)
         if img is None:
             continue
         sched = random_schedule(rng, model.au_lo - ad.theta[AU], model.au_hi - ad.theta[AU],
                                 n_frames=n_frames)
-        tr = Tracker(bare, TrackerOptions(decouple_pitch=False))
+        tr = Tracker(model, TrackerOptions(decouple_pitch=False))
         d, a = [], []
         for f in expression_sequence(img, ad.theta, model.geom, rng, n_frames=n_frames,
                                      schedule=sched):
             r = tr.track(f.image, f.timestamp_ms)
-            if r.status.name == "TRACKING" and r.pose is not None:
+            if r.status is TrackStatus.TRACKING:
                 d.append(r.pose.rx - f.theta[0])
                 a.append(r.action_units)
         if len(d) < n_frames // 2:
@@ -80,7 +78,6 @@ def learn_pitch_coupling(model, stills: Sequence, *, rng: np.random.Generator,
         d_arr, a_arr = np.array(d[10:]), np.array(a[10:])  # after detection and first fits
         devs.append(d_arr - d_arr.mean())
         aus.append(a_arr - a_arr.mean(0))
-        n_seq += 1
         if progress and (si + 1) % 10 == 0:
             progress(f"pitch coupling: {si + 1}/{len(stills)} renders")
     if not devs:
@@ -91,7 +88,7 @@ def learn_pitch_coupling(model, stills: Sequence, *, rng: np.random.Generator,
     lam = alpha * np.trace(g) / len(g) * 1e-2
     c = np.linalg.solve(g + lam * np.eye(len(g)), x.T @ y)
     resid = y - x @ c
-    report = {"n_sequences": n_seq, "n_frames": int(len(y)),
+    report = {"n_sequences": len(devs), "n_frames": int(len(y)),
               "pitch_dev_sd_deg_before": float(np.degrees(y.std())),
               "pitch_dev_sd_deg_after": float(np.degrees(resid.std())),
               "coefficients_deg_per_unit": [float(v) for v in np.degrees(c)]}

@@ -490,9 +490,21 @@ def _readout(head, geom, theta, frame, spec, refiner=None):
     return refiner.refine(maps, spec, aff, p, float(theta[1]))
 
 
+def _point_samples(maps, spec, aff, points, truth):
+    """One training row of a refinement: descriptors at ``points`` and their targets.
+
+    The descriptors are read at ``points`` (image pixels) on a frame's ``maps``; the targets
+    are ``truth - points`` in that frame's pixels (``aff``: image -> frame).
+    """
+    from .features import sample_descriptors
+
+    lin, t = aff[:, :2], aff[:, 2]
+    pf = points @ lin.T + t
+    return sample_descriptors(maps, spec, pf), (truth @ lin.T + t) - pf
+
+
 def _train_refiner(crops, geom, spec, head, samples, rng, yaw_edges=()):
     """Train the landmark refinement on the cascade's final training samples (iBUG crops)."""
-    from .features import sample_descriptors
     from .refine import train_refiner
 
     idx = np.array([j for j, i in enumerate(samples["img"]) if crops[i].points is not None])
@@ -501,13 +513,9 @@ def _train_refiner(crops, geom, spec, head, samples, rng, yaw_edges=()):
     desc = np.empty((len(idx), 68, spec.desc_len), np.float32)
     target = np.empty((len(idx), 68, 2))
     for r, j in enumerate(idx):
-        c = crops[samples["img"][j]]
         maps, aff = samples["frames"][j]
-        p = head.points(geom, samples["theta"][j])
-        lin = aff[:, :2]
-        pf = p @ lin.T + aff[:, 2]
-        desc[r] = sample_descriptors(maps, spec, pf)
-        target[r] = (c.points @ lin.T + aff[:, 2]) - pf
+        desc[r], target[r] = _point_samples(maps, spec, aff, head.points(geom, samples["theta"][j]),
+                                            crops[samples["img"][j]].points)
     refiner, report = train_refiner(desc, target, samples["is_val"][idx],
                                     yaw=samples["theta"][idx][:, 1], yaw_edges=yaw_edges)
     return refiner, report, idx
@@ -521,23 +529,17 @@ def _train_fine(greys, crops, geom, spec, fine_spec, head, refiner, samples, idx
     cascade pose; descriptors at the first refinement's points, targets the annotated points
     minus those (fine-frame pixels); validation people as the cascade's.
     """
-    from .features import face_frame, frame_maps, sample_descriptors
-    from .refine import train_refiner
+    from .refine import fine_maps, train_refiner
 
     desc = np.empty((len(idx), len(points), fine_spec.desc_len), np.float32)
     target = np.empty((len(idx), len(points), 2))
     for r, j in enumerate(idx):
         i = samples["img"][j]
-        c = crops[i]
         th = samples["theta"][j]
         maps, aff = samples["frames"][j]
         p1 = refiner.refine(maps, spec, aff, head.points(geom, th), float(th[1]))[0][points]
-        frame, aff2 = face_frame(greys[i], fine_spec, th[:6])
-        maps2 = frame_maps(frame, fine_spec)
-        lin = aff2[:, :2]
-        pf = p1 @ lin.T + aff2[:, 2]
-        desc[r] = sample_descriptors(maps2, fine_spec, pf)
-        target[r] = (c.points[points] @ lin.T + aff2[:, 2]) - pf
+        fmaps, faff = fine_maps(greys[i], fine_spec, th)
+        desc[r], target[r] = _point_samples(fmaps, fine_spec, faff, p1, crops[i].points[points])
     return train_refiner(desc, target, samples["is_val"][idx], alphas=(0.03, 0.1, 0.3, 1.0, 3.0),
                          yaw=samples["theta"][idx][:, 1], yaw_edges=yaw_edges)
 
@@ -795,7 +797,7 @@ def load_model(path: Path, *, with_skin: bool = True, accept_older: bool = False
     if "fine_w" in a:
         fine = _load_refiner("fine", a, header)
         fine_spec = FrameSpec(**header["fine_spec"])
-        fine_points = a["fine_points"] if "fine_points" in a else _ro(np.arange(68))
+        fine_points = a["fine_points"]
     warm_up()  # compile (or load the cached) feature kernels now, not on the first frame
     return ActiveModel(
         geom=geom,

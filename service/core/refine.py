@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from .face import read_out
 from .features import FrameSpec, _sample, face_frame_scaled, frame_maps
 
-__all__ = ["LandmarkRefiner", "fine_pass", "refine_tail", "train_refiner"]
+__all__ = ["LandmarkRefiner", "fine_maps", "fine_pass", "refine_tail", "train_refiner"]
 
 
 @dataclass(frozen=True)
@@ -160,6 +160,17 @@ def refine_tail(refiner: LandmarkRefiner, maps: NDArray, spec: FrameSpec,
     return verts, pts, lms0, lms, lengths
 
 
+def fine_maps(image: NDArray, spec: FrameSpec, theta: NDArray[np.float64], image_scale: int = 1
+              ) -> tuple[NDArray[np.float32], NDArray[np.float64]]:
+    """The fine refinement's maps and image -> frame map at the pose of ``theta``.
+
+    Its own face frame (``spec``) cut from ``image`` (decoded at ``1 / image_scale``) and
+    read as ``spec.kind`` names; what the refinement reads in training and per frame alike.
+    """
+    frame, affine = face_frame_scaled(image, spec, theta[:6], image_scale)
+    return frame_maps(frame, spec), affine
+
+
 def fine_pass(fine: LandmarkRefiner, spec: FrameSpec, which: NDArray[np.int64], image: NDArray,
               image_scale: int, theta: NDArray[np.float64], points: NDArray[np.float64]
               ) -> tuple[NDArray[np.float64], NDArray[np.float32]]:
@@ -169,8 +180,7 @@ def fine_pass(fine: LandmarkRefiner, spec: FrameSpec, which: NDArray[np.int64], 
     fitted pose ``theta``; returns all the points (the others unchanged) and the
     corrections' lengths (its pixels).
     """
-    frame, affine = face_frame_scaled(image, spec, theta[:6], image_scale)
-    maps = frame_maps(frame, spec)
+    maps, affine = fine_maps(image, spec, theta, image_scale)
     yaw = float(theta[1])
     if len(which) == len(points):  # all of them (the default): no copies
         return fine.refine(maps, spec, affine, points, yaw)
@@ -224,11 +234,13 @@ def train_refiner(
         return LandmarkRefiner(m.astype(np.float32), w.astype(np.float32),
                                ym.astype(np.float32), alpha)
 
-    def fit_rows(rows: NDArray[np.bool_]) -> tuple[LandmarkRefiner, LandmarkRefiner, dict]:
+    def fit_rows(rows: NDArray[np.bool_]
+                 ) -> tuple[LandmarkRefiner, LandmarkRefiner, NDArray[np.float64], dict]:
         """One map for ``rows``, its strength chosen on their validation people.
 
         Returns the map fitted on the training people (scored), the one refitted on all of
-        ``rows`` (kept) and the report.
+        ``rows`` (kept), the scored map's mean error per point on the validation people, and
+        the report.
         """
         val = rows & is_val
         best = None
@@ -237,19 +249,19 @@ def train_refiner(
         for a in alphas:
             r = fit(mom_tr, a)
             pred = np.einsum("npd,pdc->npc", desc[val], r.weights) + r.offset
-            e = float(np.linalg.norm(target[val] - pred, axis=2).mean())
-            scores[a] = e
+            per_point = np.linalg.norm(target[val] - pred, axis=2).mean(0)
+            scores[a] = e = float(per_point.mean())
             if best is None or e < best[0]:
-                best = (e, a, r)
+                best = (e, a, r, per_point)
         assert best is not None
         final = fit(moments(rows), best[1])
         for arr in (final.mu, final.weights, final.bias):
             arr.setflags(write=False)
-        return best[2], final, {"alpha": best[1], "val_px_after": best[0],
-                                "val_px_by_alpha": {str(k): v for k, v in scores.items()}}
+        return best[2], final, best[3], {"alpha": best[1], "val_px_after": best[0],
+                                         "val_px_by_alpha": {str(k): v for k, v in scores.items()}}
 
     base = float(np.linalg.norm(target[is_val], axis=2).mean())
-    one, final, rep = fit_rows(np.ones(n, bool))
+    _, final, e_one, rep = fit_rows(np.ones(n, bool))
     report = {"alpha": rep["alpha"], "val_px_before": base, "val_px_after": rep["val_px_after"],
               "val_px_by_alpha": rep["val_px_by_alpha"]}
     if yaw is None or not len(yaw_edges):
@@ -260,19 +272,17 @@ def train_refiner(
         rows = bins == k
         if (rows & tr).sum() < 10 * d or (rows & is_val).sum() < 10:
             raise ValueError(f"train_refiner: too few samples for yaw bank {k}")
-        a, b, r = fit_rows(rows)
+        a, b, _, r = fit_rows(rows)
         scored.append(a)
         kept.append(b)
         centres.append(float(np.median(yaw[rows])))
         report[f"bank{k}"] = {"n": int(rows.sum()), "centre": centres[-1], **r}
     # per point, the banks or the one map, whichever does better on the validation people
-    vi = np.flatnonzero(is_val)
-    probe = replace(one, banks=tuple(scored), centres=tuple(centres))
-    e_one = np.stack([np.linalg.norm(target[i] - one.frame_delta(desc[i]), axis=1) for i in vi])
+    probe = replace(final, banks=tuple(scored), centres=tuple(centres))
     e_banks = np.stack([np.linalg.norm(target[i] - probe.frame_delta(desc[i], float(yaw[i])),
-                                       axis=1) for i in vi])
-    use = e_banks.mean(0) < e_one.mean(0)  # (P,)
-    report["val_px_after_banks"] = float(np.where(use, e_banks.mean(0), e_one.mean(0)).mean())
+                                       axis=1) for i in np.flatnonzero(is_val)]).mean(0)
+    use = e_banks < e_one  # (P,)
+    report["val_px_after_banks"] = float(np.where(use, e_banks, e_one).mean())
     report["banked_points"] = [int(k) for k in np.flatnonzero(use)]
     report["yaw_edges"] = [float(v) for v in yaw_edges]
     if not use.any():
