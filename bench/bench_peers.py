@@ -9,7 +9,9 @@ stdin/stdout, so the product venv never needs dlib and dlib's venv never needs o
 Run (about 15-25 minutes on 2 cores, most of it building the hold-out model once)::
 
     python3 -m venv .venv-peers
-    .venv-peers/bin/pip install dlib-bin face_recognition_models numpy 'opencv-python-headless<5'
+    .venv-peers/bin/pip install dlib-bin face_recognition_models 'numpy<2' \
+        'opencv-python-headless<5' absl-py attrs flatbuffers 'protobuf<5' matplotlib
+    .venv-peers/bin/pip install --no-deps mediapipe==0.10.14   # optional: FaceMesh peer
     .venv/bin/python bench/bench_peers.py --out out/bench_peers.json
 
 The hold-out model (every annotated face except the evaluation people) is cached in
@@ -86,16 +88,19 @@ def peer_worker() -> int:
     hog = dlib.get_frontal_face_detector()
     inp, out = sys.stdin.buffer, sys.stdout
     rgb = None
-    out.write(
-        json.dumps(
-            {
-                "dlib": dlib.__version__,
-                "model": Path(dat).name,
-                "face_recognition_models": version("face_recognition_models"),
-            }
-        )
-        + "\n"
-    )
+    info = {
+        "dlib": dlib.__version__,
+        "model": Path(dat).name,
+        "face_recognition_models": version("face_recognition_models"),
+    }
+    try:  # MediaPipe's FaceMesh (legacy solution, models bundled in its wheel): optional
+        import mediapipe as mp
+
+        info["mediapipe"] = mp.__version__
+    except ImportError:
+        mp = None
+    meshes: dict = {}
+    out.write(json.dumps(info) + "\n")
     out.flush()
     while True:
         raw = inp.read(4)
@@ -130,6 +135,29 @@ def peer_worker() -> int:
                 "boxes": [[d.left() / k, d.top() / k, d.right() / k, d.bottom() / k] for d in dets],
                 "ms": ms,
             }
+        elif hdr["op"] == "mesh":
+            # MediaPipe FaceMesh on the current image: 468 (x, y, z) in pixels (z at x's
+            # scale), or null. mode "static": every image on its own (own face detector);
+            # "video": one tracking graph per key (reset: a new one), as an app runs it.
+            if mp is None:
+                ans = {"error": "mediapipe is not installed in .venv-peers"}
+            else:
+                key = (hdr.get("mode", "static"), hdr.get("key", ""))
+                if hdr.get("reset") and key in meshes:
+                    meshes.pop(key).close()
+                if key not in meshes:
+                    meshes[key] = mp.solutions.face_mesh.FaceMesh(
+                        static_image_mode=key[0] == "static",
+                        max_num_faces=int(hdr.get("max_faces", 1)),
+                        refine_landmarks=bool(hdr.get("refine", True)),
+                        min_detection_confidence=0.5, min_tracking_confidence=0.5)
+                t0 = time.perf_counter()
+                r = meshes[key].process(rgb)
+                ms = (time.perf_counter() - t0) * 1e3
+                h, w = rgb.shape[:2]
+                faces = [[[p.x * w, p.y * h, p.z * w] for p in f.landmark[:468]]
+                         for f in (r.multi_face_landmarks or [])]
+                ans = {"pts": faces[0] if faces else None, "faces": faces, "ms": ms}
         else:
             ans = {"error": f"unknown op {hdr['op']}"}
         out.write(json.dumps(ans) + "\n")
@@ -168,6 +196,20 @@ class Peer:
     def hog(self, upsample: int = 0, max_side: int = 640) -> tuple[list, float]:
         a = self._ask({"op": "hog", "upsample": upsample, "max_side": max_side})
         return a["boxes"], a["ms"]
+
+    def mesh(self, mode: str = "static", key: str = "", reset: bool = False,
+             refine: bool = True, max_faces: int = 1) -> tuple[np.ndarray | None, float]:
+        """MediaPipe FaceMesh on the current image: (468, 3) pixels or None, and its ms.
+
+        With ``max_faces`` > 1 the first array is (n, 468, 3) (n may be 0).
+        """
+        a = self._ask({"op": "mesh", "mode": mode, "key": key, "reset": reset,
+                       "refine": refine, "max_faces": max_faces})
+        if "error" in a:
+            raise RuntimeError(a["error"])
+        if max_faces > 1:
+            return np.asarray(a["faces"], np.float64).reshape(-1, 468, 3), a["ms"]
+        return (None if a["pts"] is None else np.asarray(a["pts"], np.float64)), a["ms"]
 
     def close(self) -> None:
         self.proc.stdin.close()

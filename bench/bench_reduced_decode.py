@@ -11,7 +11,7 @@ decode of the same frames as the unit (all timed in the same loop).
 against the truth.
 
     taskset -c 1 .venv/bin/python bench/bench_reduced_decode.py [--synth 10] [--model M.npz] \
-        [--no-fine]
+        [--no-fine] [--cascade-pitch]
 """
 
 from __future__ import annotations
@@ -121,12 +121,15 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--synth", type=int, default=0, metavar="N")
     ap.add_argument("--model", type=Path, default=None, help="model file (default: the built one)")
+    ap.add_argument("--cascade-pitch", action="store_true",
+                    help="TrackerOptions(rigid_pitch=False): the cascade's own pitch")
     ap.add_argument("--no-fine", action="store_true",
                     help="TrackerOptions(fine_landmarks=False): without the fine refinement")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     model = load_model(args.model, accept_older=True) if args.model else ensure_model()
-    options = TrackerOptions(fine_landmarks=not args.no_fine)
+    options = TrackerOptions(fine_landmarks=not args.no_fine,
+                             rigid_pitch=not args.cascade_pitch)
     print(f"load {os.getloadavg()[0]:.2f}")
     print("| clip | frames | at half size | landmark diff / IOD mean | max | BGR decode us "
           "| full: decode grey + track us | half: decode + track us | track / BGR decode, "

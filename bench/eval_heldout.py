@@ -18,6 +18,11 @@ dlib run on the same faces, from the same start box, in one run.
   difference between markups does not count; per-point means; failures > 0.1.
 - Fit-quality estimate: Spearman (and Pearson) rank correlation of ``error`` with the true
   68-point error over the faces, all and converged (< 0.1) only.
+- MediaPipe FaceMesh (when ``.venv-peers`` has it): stills in static mode from its own
+  detector (up to 4 faces, the one whose landmark box overlaps the markup's, IoU >= 0.3, as
+  for dlib's HOG box; none: a failure), video in its tracking mode; its 468 vertices read as the
+  68 iBUG points by the map ``mediapipe68`` fits on training stills. "15 points": the
+  points every markup means alike (:data:`SEMANTIC15`), as the issue's video measure.
 - Synthetic video from held-out 300-W stills (``synth.synthetic_sequence``): ours
   (``Tracker.track``, own finder), dlib from the previous frame's landmarks (start: its HOG
   box); jitter = median over frames of the mean over the 68 points of |r_k - (r_{k-1} +
@@ -45,6 +50,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from bench_peers import INNER49, Peer, log, ltrb  # noqa: E402
+from mediapipe68 import mapping as mediapipe_mapping  # noqa: E402
+from mediapipe68 import to68  # noqa: E402
 
 from service import settings  # noqa: E402
 from service.core.annotations import iter_heldout  # noqa: E402
@@ -53,6 +60,9 @@ from service.core.model import load_model  # noqa: E402
 from service.core.tracker import Tracker, TrackerOptions  # noqa: E402
 
 FAIL = 0.1
+#: 15 points with one meaning in every markup (the issue's video measure uses 15 such points):
+#: brow ends, eye corners, nose tip, subnasale, mouth corners, lip middles, chin
+SEMANTIC15 = [17, 21, 22, 26, 36, 39, 42, 45, 30, 33, 48, 51, 54, 57, 8]
 REGIONS = {"jaw": range(0, 17), "brows": range(17, 27), "nose": range(27, 36),
            "eyes": range(36, 48), "mouth_outer": range(48, 60), "mouth_inner": range(60, 68)}
 
@@ -88,6 +98,8 @@ def summarise(res: np.ndarray, est: np.ndarray | None = None) -> dict:
         "mean": float(e.mean()), "median": float(np.median(e)),
         "fail": float((np.sum(e > FAIL) + (~ok).sum()) / len(res)),
         "inner49": float(d[:, INNER49].mean()),
+        "semantic15": float(d[:, SEMANTIC15].mean()),
+        "semantic15_offset_free": float(np.linalg.norm(off[:, SEMANTIC15], axis=2).mean()),
         "offset_free": float(np.linalg.norm(off, axis=2).mean()),
         "per_point": d.mean(0).round(4).tolist(),
         "regions": {k: float(d[:, list(v)].mean()) for k, v in REGIONS.items()},
@@ -116,7 +128,9 @@ def eval_stills(models: dict, anns, peer, limit: int | None,
     :func:`summarise` per method, and the raw residuals under ``"residuals"`` (method ->
     list of (68, 2) or NaN rows, in the order of ``"sources"``) for pooling across runs.
     """
-    per: dict[str, list] = {k: [] for k in [*models, "dlib_haar", "dlib_hog"]}
+    mp68 = _mediapipe_map(peer)
+    peers = ["dlib_haar", "dlib_hog"] + (["mediapipe"] if mp68 else [])
+    per: dict[str, list] = {k: [] for k in [*models, *peers]}
     est: dict[str, list] = {k: [] for k in models}
     acc: dict[str, list] = {k: [] for k in models}
     ms: dict[str, list] = {k: [] for k in per}
@@ -166,6 +180,14 @@ def eval_stills(models: dict, anns, peer, limit: int | None,
             p, t = peer.predict(ltrb(hbest))
             per["dlib_hog"].append(aligned_residual(p, a.points))
             ms["dlib_hog"].append(t)
+        if mp68:  # its own detector; of up to 4 faces the one on the markup (as dlib HOG's)
+            meshes, t = peer.mesh("static", key="multi", max_faces=4)
+            cand = [to68(mm, mp68) for mm in meshes]
+            mbest = max(cand, key=lambda q: box_iou(landmark_box(q), tb), default=None)
+            per["mediapipe"].append(
+                nan if mbest is None or box_iou(landmark_box(mbest), tb) < 0.3
+                else aligned_residual(mbest, a.points))
+            ms["mediapipe"].append(t)
         if (k + 1) % 100 == 0:
             log(f"stills {k + 1}/{len(sel)}")
     src = np.array(src)
@@ -189,6 +211,13 @@ def eval_stills(models: dict, anns, peer, limit: int | None,
     return out
 
 
+def _mediapipe_map(peer) -> dict | None:
+    """The FaceMesh -> iBUG-68 map (``mediapipe68``), or None without MediaPipe in the peers."""
+    if "mediapipe" not in peer.info:
+        return None
+    return mediapipe_mapping(peer, settings.data_dir(), log=log)
+
+
 def eval_synth(models: dict, anns, peer, n_seq: int, n_frames: int, rng,
                sources: tuple[str, ...] = ("300w_indoor", "300w_outdoor")) -> dict:
     from service.core.adaptations import fit_dataset
@@ -200,7 +229,8 @@ def eval_synth(models: dict, anns, peer, n_seq: int, n_frames: int, rng,
     accepted, _ = fit_dataset(data, data / "candide3" / "candide3.wfm", n_workers=1,
                               anns=[pool[i] for i in pick])
     stills = accepted[:n_seq]
-    meths = [*models, "dlib_prev"]
+    mp68 = _mediapipe_map(peer)
+    meths = [*models, "dlib_prev"] + (["mediapipe_video"] if mp68 else [])
     res = {m: np.full((len(stills), n_frames, 68, 2), np.nan) for m in meths}
     est = {m: np.full((len(stills), n_frames), np.nan) for m in models}
     ms = {m: [] for m in meths}
@@ -233,6 +263,12 @@ def eval_synth(models: dict, anns, peer, n_seq: int, n_frames: int, rng,
                 ms["dlib_prev"].append(t)
                 res["dlib_prev"][si, k] = aligned_residual(p, fr.points)
                 prev = p
+            if mp68:  # FaceMesh as an app runs it on video: its own tracking graph
+                mesh, t = peer.mesh("video", key=f"synth{si}", reset=k == 0)
+                ms["mediapipe_video"].append(t)
+                if mesh is not None:
+                    res["mediapipe_video"][si, k] = aligned_residual(to68(mesh, mp68),
+                                                                     fr.points)
         log(f"synth {si + 1}/{len(stills)}: " + ", ".join(
             f"{m} {np.nanmedian(np.linalg.norm(res[m][si], axis=2).mean(1)):.3f}"
             for m in meths))
@@ -250,6 +286,9 @@ def eval_synth(models: dict, anns, peer, n_seq: int, n_frames: int, rng,
             "fail": float(np.mean(~(e <= FAIL))),
             "offset_free": float(np.nanmean(np.linalg.norm(off, axis=3))),
             "inner49": float(np.nanmean(d[:, :, INNER49])),
+            "semantic15": float(np.nanmean(d[:, :, SEMANTIC15])),
+            "semantic15_offset_free": float(np.nanmean(np.linalg.norm(off[:, :, SEMANTIC15],
+                                                                      axis=3))),
             "jitter": float(np.nanmedian(j)),
             "seq_failed_at_end": int(np.sum(~(e[:, -1] <= FAIL))),
             "ms": float(np.median(ms[m])) if ms[m] else None,
@@ -324,17 +363,20 @@ def tables(res: dict) -> str:
     for g, rows in res.get("stills", {}).get("sets", {}).items():
         lines += [f"\n**{g}** (Haar start box; detector misses: "
                   f"{res['stills']['detector_misses']})\n",
-                  "| method | n | mean | median | offset-free | inner-49 | fail >0.1 | "
-                  "no result / rejected | same faces as dlib-HOG: mean | Spearman(error est., "
-                  "true) all / converged | ms/face |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "| method | n | mean | median | offset-free | inner-49 | "
+                  "15 points (offset-free) | fail >0.1 | no result / rejected | "
+                  "same faces as dlib-HOG: mean | Spearman(error est., true) all / converged | "
+                  "ms/face |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for name, r in rows.items():
             sp = (f"{r['spearman_all']:.2f} / {r['spearman_converged']:.2f}"
                   if "spearman_all" in r else "-")
             rej = f"{r['no_result']} / {r.get('rejected', '-')}"
             ms = f"{r['ms']:.1f}" if r.get("ms") is not None else "-"
             lines.append(f"| {name} | {r['n']} | {r['mean']:.4f} | {r['median']:.4f} | "
-                         f"{r['offset_free']:.4f} | {r['inner49']:.4f} | {r['fail']:.3f} | {rej}"
+                         f"{r['offset_free']:.4f} | {r['inner49']:.4f} | "
+                         f"{r['semantic15']:.4f} ({r['semantic15_offset_free']:.4f}) | "
+                         f"{r['fail']:.3f} | {rej}"
                          f" | {r['same_faces_as_hog']:.4f} | {sp} | {ms} |")
         lines += ["", "| method | " + " | ".join(REGIONS) + " |",
                   "|---|" + "---|" * len(REGIONS)]
@@ -345,16 +387,18 @@ def tables(res: dict) -> str:
         s = res["synth"]
         lines += [f"\n**Synthetic video** ({s['n_sequences']} held-out 300-W stills x "
                   f"{s['n_frames']} frames)\n",
-                  "| method | mean | median | offset-free | inner-49 | fail >0.1 | jitter | "
-                  "failed at end | Spearman all / converged | ms/frame |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+                  "| method | mean | median | offset-free | inner-49 | 15 points (offset-free) | "
+                  "fail >0.1 | jitter | failed at end | Spearman all / converged | ms/frame |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
         for m, r in s.items():
             if not isinstance(r, dict):
                 continue
             sp = (f"{r['spearman_all']:.2f} / {r['spearman_converged']:.2f}"
                   if "spearman_all" in r else "-")
             lines.append(f"| {m} | {r['mean']:.4f} | {r['median']:.4f} | {r['offset_free']:.4f}"
-                         f" | {r['inner49']:.4f} | {r['fail']:.3f} | {r['jitter']:.4f} | "
+                         f" | {r['inner49']:.4f} | {r['semantic15']:.4f} "
+                         f"({r['semantic15_offset_free']:.4f}) | {r['fail']:.3f} | "
+                         f"{r['jitter']:.4f} | "
                          f"{r['seq_failed_at_end']}/{s['n_sequences']} | {sp} | {r['ms']:.2f} |")
     return "\n".join(lines)
 
@@ -362,7 +406,7 @@ def tables(res: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", nargs="+", default=[f"current={settings.default_model_path()}"],
-                    help="name=path.npz[:norefine][,nocal][,nofine] ...")
+                    help="name=path.npz[:norefine][,nocal][,nofine][,cascade] ...")
     ap.add_argument("--limit", type=int, default=None, help="first N faces of each set")
     ap.add_argument("--n-synth", type=int, default=8)
     ap.add_argument("--n-frames", type=int, default=150)
@@ -381,10 +425,12 @@ def main(argv=None) -> int:
         m = load_model(Path(path), accept_older=True)
         # ablations of the same model: norefine reports the unrefined read-out, nofine the
         # read-out without the fine refinement, nocal never calibrates the person's shape
-        # units (they are fitted afresh on every frame)
+        # units (they are fitted afresh on every frame), cascade reports the cascade's own
+        # pitch (TrackerOptions(rigid_pitch=False))
         flags = set(flag.split(",")) if flag else set()
         models[name] = (m, TrackerOptions(refine_landmarks="norefine" not in flags,
                                           fine_landmarks="nofine" not in flags,
+                                          rigid_pitch="cascade" not in flags,
                                           calibration_frames=0 if "nocal" in flags else
                                           TrackerOptions().calibration_frames))
     anns = list(iter_heldout(settings.data_dir()))

@@ -7,12 +7,16 @@
   the mean absolute pitch/yaw/roll error against the fit's pose, the largest deviation of the
   tracked pitch from its own median on the neutral frames while an expression is on
   ("expression-induced"), and the correlation of that deviation with each AU change.
-- **Real clips**: an independent head pose from dlib's 68 points (HOG box on every frame,
-  falling back to the previous frame's landmarks): only the rigid points (eye corners, nose
-  bridge and tip, nostrils: no mouth, brow or jaw point, so expression cannot enter) fitted
-  by weak perspective to the same points of a canonical 3-D face (CANDIDE-3's neutral shape
-  with the population-mean shape units; MediaPipe's FaceMesh needs model files its wheel
-  does not ship, so it is not used). Reported: the tracked minus the independent pitch
+- **Real clips**: an independent head pose from MediaPipe FaceMesh in its tracking mode.
+  Default (``mediapipe3d``): the rotation of a 3-D Procrustes fit of the mesh's rigid
+  vertices (nose, eye corners, forehead) to a canonical FaceMesh (the mean of the training
+  stills' meshes, posed in CANDIDE-3's frame: ``mediapipe68.canonical``). Or
+  (``--independent mediapipe`` / ``dlib``) the mesh read as iBUG points (``mediapipe68``) or
+  dlib's 68 points (HOG box on every frame, falling back to the previous frame's landmarks),
+  of which only the rigid points (eye corners, nose bridge and tip, nostrils: no mouth,
+  brow or jaw point, so expression cannot enter) are fitted by weak perspective to the same
+  points of a canonical 3-D face (CANDIDE-3's neutral shape with the population-mean shape
+  units). Reported: the tracked minus the independent pitch
   (mean, standard deviation), its correlation with each tracked AU, and the correlation of
   the two pitches.
 
@@ -60,7 +64,7 @@ def _corr(a, b) -> float:
     return float(np.corrcoef(a[ok], b[ok])[0, 1])
 
 
-def synth(models: dict, n_seq: int, rng) -> dict:
+def synth(models: dict, n_seq: int, rng, peer=None) -> dict:
     from service.core.adaptations import fit_dataset
     from service.core.annotations import iter_heldout
     from service.core.synth import EXPRESSION_SCHEDULE, expression_sequence
@@ -73,8 +77,14 @@ def synth(models: dict, n_seq: int, rng) -> dict:
     stills = [a for a in acc if abs(a.theta[0]) < 0.3 and abs(a.theta[1]) < 0.35][:n_seq]
     geom = next(iter(models.values()))[0].geom
     out: dict = {"n_sequences": len(stills), "stills": [a.ann.image_path.name for a in stills]}
+    mp = None
+    if peer is not None and "mediapipe" in peer.info:  # the clips' independent pose, checked
+        from mediapipe68 import canonical, mapping, pose3d
+
+        mp = canonical(peer, data, mapping(peer, data, log=log), log=log)
+    names = [*models] + (["mediapipe3d"] if mp is not None else [])
     rows = {n: {"pitch_err": [], "yaw_err": [], "roll_err": [], "pitch_dev_max": [],
-                "dev": [], "au": [], "lost": 0} for n in models}
+                "dev": [], "au": [], "lost": 0} for n in names}
     for si, ad in enumerate(stills):
         img = cv2.imread(str(ad.ann.image_path), cv2.IMREAD_COLOR)
         frames = list(expression_sequence(img, ad.theta, geom, np.random.default_rng(100 + si)))
@@ -82,13 +92,20 @@ def synth(models: dict, n_seq: int, rng) -> dict:
         for _, start, length, _ in EXPRESSION_SCHEDULE:
             on[start:start + length] = True
         true_au = np.stack([f.theta[AU] - frames[0].theta[AU] for f in frames])
-        for name, (m, opt) in models.items():
-            tr = Tracker(m, opt)
+        for name in names:
             pose = np.full((len(frames), N_POSE), np.nan)
-            for k, f in enumerate(frames):
-                r = tr.track(f.image, f.timestamp_ms)
-                if r.has_face:
-                    pose[k] = r.pose.as_array()
+            if name == "mediapipe3d":  # FaceMesh in its tracking mode, 3-D Procrustes pose
+                for k, f in enumerate(frames):
+                    peer.image(f.image)
+                    mesh, _ = peer.mesh("video", key=f"expr{si}", reset=k == 0)
+                    if mesh is not None:
+                        pose[k, :3] = pose3d(mesh, mp)
+            else:
+                tr = Tracker(*models[name])
+                for k, f in enumerate(frames):
+                    r = tr.track(f.image, f.timestamp_ms)
+                    if r.has_face:
+                        pose[k] = r.pose.as_array()
             truth = frames[0].theta[:N_POSE]
             ok = np.isfinite(pose[:, 0])
             rows[name]["lost"] += int((~ok).sum())
@@ -105,7 +122,7 @@ def synth(models: dict, n_seq: int, rng) -> dict:
             rows[name]["au"].append(true_au[10:])
         log(f"synth {si + 1}/{len(stills)}: " + ", ".join(
             f"{n} pitch err {rows[n]['pitch_err'][-1]:.1f} deg, expression dev max "
-            f"{rows[n]['pitch_dev_max'][-1]:.1f}" for n in models))
+            f"{rows[n]['pitch_dev_max'][-1]:.1f}" for n in names))
     for name, r in rows.items():
         dev = np.concatenate(r["dev"])
         au = np.concatenate(r["au"])
@@ -144,13 +161,47 @@ def independent_pose(pts68: np.ndarray, geom, su_mean, th0=None) -> np.ndarray:
     return least_squares(res, th0, x_scale="jac").x
 
 
-def clips(models: dict, max_frames: int | None) -> dict:
+#: model name -> iBUG points of an offline joint fit (``:joint`` / ``:joint51``; experiment)
+JOINT: dict[str, np.ndarray] = {}
+
+
+def joint_pose(m, tr, r, rows: np.ndarray) -> np.ndarray:
+    """Pose (6,) of CANDIDE-3 with the person's shape units, pose and action units fitted
+    jointly to the tracked landmarks ``rows`` (an offline experiment, not the tracker)."""
+    from scipy.optimize import least_squares
+
+    from service.core.face import SU, project_points
+
+    head = m.heads["ibug68"]
+    au0 = tr._au0 if tr._au0 is not None else np.zeros(7)
+    su = r.shape_units
+    x0 = np.concatenate([r.pose.as_array(), r.action_units + au0])
+    tgt = r.landmarks[rows]
+    th = np.zeros(27)
+    th[SU] = su
+
+    def res(x):
+        th[:6], th[AU] = x[:6], x[6:]
+        v = m.geom.vertices(th[SU], th[AU], head.anchors[rows]) + head.offsets[rows]
+        return np.concatenate([(project_points(v, x[:6]) - tgt).ravel() / x[5],
+                               0.05 * (x[6:] - au0)])  # a weak prior: the resting expression
+
+    return least_squares(res, x0, x_scale="jac").x
+
+
+def clips(models: dict, max_frames: int | None, independent: str = "mediapipe") -> dict:
     from bench_peers import Peer
+    from mediapipe68 import canonical, mapping, pose3d, to68
 
     from service.core.detect import landmark_box
 
     data = settings.data_dir()
     peer = Peer()
+    if independent.startswith("mediapipe") and "mediapipe" not in peer.info:
+        raise SystemExit("MediaPipe is not in .venv-peers (bench_peers.py says how); "
+                         "or pass --independent dlib")
+    mp68 = mapping(peer, data, log=log) if independent.startswith("mediapipe") else None
+    canon = canonical(peer, data, mp68, log=log) if independent == "mediapipe3d" else None
     geom = next(iter(models.values()))[0].geom
     su_mean = next(iter(models.values()))[0].su_mean
     out: dict = {}
@@ -160,6 +211,17 @@ def clips(models: dict, max_frames: int | None) -> dict:
         prev, th_prev = None, None
         for k, f in enumerate(frames):
             peer.image(f)
+            if mp68 is not None:  # FaceMesh in its tracking mode, read as iBUG points
+                mesh, _ = peer.mesh("video", key=clip, reset=k == 0)
+                if mesh is None:
+                    continue
+                if canon is not None:  # its 3-D mesh's rotation
+                    ind[k] = np.degrees(pose3d(mesh, canon))
+                    continue
+                p = to68(mesh, mp68)
+                th_prev = independent_pose(p, geom, su_mean, th_prev)
+                ind[k] = np.degrees(th_prev[:3])
+                continue
             boxes, _ = peer.hog(0, 640)
             if boxes:
                 box = max(boxes, key=lambda b: (b[2] - b[0]) * (b[3] - b[1]))
@@ -173,16 +235,19 @@ def clips(models: dict, max_frames: int | None) -> dict:
             prev = p
             th_prev = independent_pose(p, geom, su_mean, th_prev)
             ind[k] = np.degrees(th_prev[:3])
-        row: dict = {"frames": len(frames)}
+        row: dict = {"frames": len(frames), "independent": independent}
         for name, (m, opt) in models.items():
             tr = Tracker(m, opt)
             pose = np.full((len(frames), 3), np.nan)
             aus = np.full((len(frames), 7), np.nan)
+            joint = JOINT.get(name)
             for k, f in enumerate(frames):
                 r = tr.track(f, k * 40)
                 if str(r.status) == "tracking":
                     pose[k] = np.degrees(r.pose.as_array()[:3])
                     aus[k] = r.action_units
+                    if joint is not None:
+                        pose[k] = np.degrees(joint_pose(m, tr, r, joint)[:3])
             d = pose[:, 0] - ind[:, 0]
             ok = np.isfinite(d)
             row[name] = {
@@ -193,6 +258,11 @@ def clips(models: dict, max_frames: int | None) -> dict:
                 "roll_corr_with_independent": _corr(pose[:, 2], ind[:, 2]),
                 "corr_pitch_diff_with_au": {AU_NAMES[j]: _corr(d, aus[:, j]) for j in range(7)},
                 "independent_pitch_sd_deg": float(np.nanstd(ind[:, 0])),
+                "independent_pitch_mean_deg": float(np.nanmean(ind[ok, 0])),
+                "tracked_pitch_mean_deg": float(np.nanmean(pose[ok, 0])),
+                # tracked = slope * independent + c: how the two pitches' scales compare
+                "pitch_slope_on_independent": float(np.polyfit(ind[ok, 0], pose[ok, 0], 1)[0]),
+                "yaw_slope_on_independent": float(np.polyfit(ind[ok, 1], pose[ok, 1], 1)[0]),
                 "frames_compared": int(ok.sum()),
             }
         out[Path(clip).stem] = row
@@ -225,7 +295,8 @@ def tables(res: dict) -> str:
                          f"{r['pitch_expression_dev_sd_deg']:.2f} | {cr} |")
     c = res.get("clips")
     if c:
-        lines += ["\n**Real clips**: tracked pitch minus the independent pitch (dlib rigid "
+        who = next(iter(c.values())).get("independent", "dlib")
+        lines += [f"\n**Real clips**: tracked pitch minus the independent pitch ({who} rigid "
                   "points on a canonical face)\n",
                   "| clip | model | mean (deg) | sd (deg) | r(pitch, indep.) | r(yaw) | r(roll) | "
                   "max abs r(diff, AU) (which) | indep. pitch sd |",
@@ -248,10 +319,13 @@ def tables(res: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", nargs="+", default=[f"current={settings.default_model_path()}"],
-                    help="name=path.npz[:rigid|:decouple] ...")
+                    help="name=path.npz[:cascade|:decouple] ...")
     ap.add_argument("--sections", default="synth,clips")
     ap.add_argument("--n-synth", type=int, default=8)
     ap.add_argument("--max-frames", type=int, default=None, help="per clip")
+    ap.add_argument("--independent", choices=("mediapipe3d", "mediapipe", "dlib"),
+                    default="mediapipe3d",
+                    help="whose landmarks give the clips' independent pose")
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "pose.json")
     ap.add_argument("--tables-from", type=Path, default=None)
     args = ap.parse_args(argv)
@@ -264,16 +338,24 @@ def main(argv=None) -> int:
         name, path = spec.split("=", 1)
         path, _, flag = path.partition(":")
         m = load_model(Path(path), accept_older=True)
-        # rigid: the same model reporting the rigid points' pitch (TrackerOptions.rigid_pitch);
-        # decouple: less its learnt pitch/expression coupling (TrackerOptions.decouple_pitch)
-        models[name] = (m, TrackerOptions(rigid_pitch=flag == "rigid",
+        # rigid / cascade: the same model reporting the rigid points' pitch (the default,
+        # TrackerOptions.rigid_pitch) / the cascade's own; decouple: less its learnt
+        # pitch/expression coupling (TrackerOptions.decouple_pitch)
+        if flag.startswith("joint"):
+            JOINT[name] = np.arange(17, 68) if flag == "joint51" else np.arange(68)
+        models[name] = (m, TrackerOptions(rigid_pitch=flag != "cascade",
                                           decouple_pitch=flag == "decouple"))
     res: dict = {"command": " ".join(sys.argv)}
     sections = set(args.sections.split(","))
     if "synth" in sections:
-        res["synth"] = synth(models, args.n_synth, np.random.default_rng(0))
+        from bench_peers import PEER_PY, Peer
+
+        peer = Peer() if PEER_PY.exists() else None
+        res["synth"] = synth(models, args.n_synth, np.random.default_rng(0), peer)
+        if peer is not None:
+            peer.close()
     if "clips" in sections:
-        res["clips"] = clips(models, args.max_frames)
+        res["clips"] = clips(models, args.max_frames, args.independent)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=1))
     print(tables(res))

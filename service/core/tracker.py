@@ -89,11 +89,15 @@ class TrackerOptions:
         Report the head pitch of a rigid fit: the person's neutral face (its shape units,
         its resting action units) posed so that its eye corners and nose bridge and tip
         match the refined landmarks (:func:`face.rigid_pose`), instead of the cascade's own
-        pitch, which trades off against the mouth's action units. The fit itself, its mesh
-        and units are unchanged. Off by default: measured (BENCHMARKS.md, issue 10 session
-        5) it lowers the spread of the pitch against an independent estimate on 4 of 5
-        clips but raises the pitch error on the synthetic renders, and its difference still
-        correlates with the action units.
+        pitch, which trades off against the mouth's action units. Its zero is the cascade's:
+        the median of the cascade's pitch minus the rigid one over the first
+        ``calibration_frames`` well-fitted frames is added (the cascade's pitch is reported
+        until then). The fit itself, its mesh and units are unchanged. On by default since
+        session 8 (BENCHMARKS.md, issue 10): on the renders with the head fixed, the pitch
+        error stays the cascade's (1.67 against 1.59 degrees) while the expressions move it
+        less (worst 4.7 against 6.2 degrees, |r| with every unit <= 0.15 against 0.22); on
+        the real clips its spread against MediaPipe's 3-D pose is lower on 4 of 5 (under 2
+        degrees on all five). Without a refinement it is the cascade's pitch.
     decouple_pitch : bool
         Report the pitch less what the model's expression renders say the fit reads into it
         from the action units' change off the person's neutral face (``model.pitch_au``,
@@ -118,7 +122,7 @@ class TrackerOptions:
     max_detect_side: int = 640
     refine_landmarks: bool = True
     fine_landmarks: bool = True
-    rigid_pitch: bool = False
+    rigid_pitch: bool = True
     decouple_pitch: bool = False
 
     def __post_init__(self) -> None:
@@ -229,6 +233,12 @@ class Tracker:
     _au0: NDArray[np.float64] = field(default_factory=lambda: np.zeros(7), init=False,
                                       repr=False)
     _calibration: Calibration | None = field(default=None, init=False, repr=False)
+    #: ``rigid_pitch``: the cascade's pitch minus the rigid fit's on well-fitted frames, and
+    #: their median once there are ``calibration_frames`` of them (the rigid pitch's zero)
+    _pitch_gaps: list = field(default_factory=list, init=False, repr=False)
+    _pitch_offset: float | None = field(default=None, init=False, repr=False)
+    _rigid_pts: tuple | None = field(default=None, init=False, repr=False)
+    _rigid_last: float | None = field(default=None, init=False, repr=False)
     _status: TrackStatus = field(default=TrackStatus.DETECTING, init=False, repr=False)
     _n_searches: int = field(default=0, init=False, repr=False)
     #: Accepted detections per candidate source (``"combined"``, ``"cascade"``, ...).
@@ -318,6 +328,8 @@ class Tracker:
         self._au0 = np.zeros(self.model.geom.au_basis.shape[2])
         self._calibration = None
         self._su_samples.clear()
+        self._pitch_gaps.clear()
+        self._pitch_offset = None
 
     def reset(self) -> None:
         """Forget the face and the timestamps (the calibration is kept)."""
@@ -328,6 +340,7 @@ class Tracker:
             reset()
         self._bad = 0
         self._recovering = 0
+        self._rigid_last = None
         self._status = TrackStatus.DETECTING
 
     def detect(self, image: NDArray[np.uint8]) -> TrackResult:
@@ -602,16 +615,33 @@ class Tracker:
                     str(self.model.info.get("data_hash", "")),
                     tuple(float(v) for v in self._au0))
 
-    def _rigid_pitch(self, th: NDArray[np.float64], lms: NDArray[np.float64], head
-                     ) -> NDArray[np.float64]:
+    def _rigid_pitch(self, th: NDArray[np.float64], lms: NDArray[np.float64], head,
+                     err: float) -> NDArray[np.float64]:
         """The fit's pose with the pitch of the rigid points' fit (see ``rigid_pitch``)."""
-        g = self.model.geom
-        pts = rigid_model_points(th, g._flat_mean, g._flat_basis,  # type: ignore[attr-defined]
-                                 head.anchors, head.offsets, self._au0)
-        p = rigid_pose(pts, np.ascontiguousarray(lms[RIGID_LANDMARKS]), th[:N_POSE].copy())
+        key = (th[SU].tobytes(), self._au0.tobytes())  # the neutral face: fixed once calibrated
+        if self._rigid_pts is None or self._rigid_pts[0] != key:
+            g = self.model.geom
+            self._rigid_pts = (key, rigid_model_points(
+                th, g._flat_mean, g._flat_basis,  # type: ignore[attr-defined]
+                head.anchors, head.offsets, self._au0))
+        p0 = th[:N_POSE].copy()
+        if self._rigid_last is not None:  # from the last frame's rigid pitch: fewer steps
+            p0[0] = self._rigid_last
+        # three Gauss-Newton steps from the cascade's pose (and the last rigid pitch): within
+        # 1e-4 degrees of the converged fit on the clips, for a third of its cost
+        p = rigid_pose(self._rigid_pts[1], np.ascontiguousarray(lms[RIGID_LANDMARKS]), p0, 3)
         pose = th[:N_POSE].copy()
-        if np.isfinite(p[0]) and abs(p[0] - th[0]) < 0.35:  # 20 degrees: else the fit's
-            pose[0] = p[0]
+        if not np.isfinite(p[0]) or abs(p[0] - th[0]) >= 0.35:  # 20 degrees: the fit's
+            self._rigid_last = None
+            return pose
+        self._rigid_last = float(p[0])
+        if self._pitch_offset is None:  # the cascade's pitch until the zero is known
+            if err <= 0.8 * self.error_threshold:
+                self._pitch_gaps.append(float(th[0] - p[0]))
+            if len(self._pitch_gaps) >= max(1, self.options.calibration_frames):
+                self._pitch_offset = float(np.median(self._pitch_gaps))
+            return pose
+        pose[0] = p[0] + self._pitch_offset
         return pose
 
     def _result(self, status: TrackStatus, ts: int, th: NDArray[np.float64], err: float,
@@ -631,7 +661,7 @@ class Tracker:
         if lms is None:  # no refined read-out from the fit: the markup head's
             lms = lms0
         elif self.options.rigid_pitch and head is not None and status is TrackStatus.TRACKING:
-            pose = self._rigid_pitch(th, lms, head)
+            pose = self._rigid_pitch(th, lms, head, err)
         c = self.model.pitch_au
         if c is not None and self.options.decouple_pitch and self.options.mode == "default":
             pose = pose.copy()

@@ -214,17 +214,28 @@ def test_rigid_pose_recovers_a_known_pose():
 
 
 def test_rigid_pitch_option_changes_only_the_reported_pitch(model, clip_frames):
-
-
-    a, b = Tracker(model), Tracker(model, TrackerOptions(rigid_pitch=True))
-    for i, f in enumerate(clip_frames[:12]):
+    """The rigid pitch takes over once its zero is known (the cascade's pitch until then),
+    and changes nothing but the pitch."""
+    n_cal = 5
+    a = Tracker(model, TrackerOptions(rigid_pitch=False, calibration_frames=n_cal))
+    b = Tracker(model, TrackerOptions(rigid_pitch=True, calibration_frames=n_cal))
+    gaps, same, differ = [], 0, 0
+    for i, f in enumerate(clip_frames[:16]):
         ra, rb = a.track(f, i * 40), b.track(f, i * 40)
-    assert str(ra.status) == str(rb.status) == "tracking"
-    np.testing.assert_array_equal(ra.points, rb.points)
-    np.testing.assert_array_equal(ra.action_units, rb.action_units)
-    pa, pb = ra.pose.as_array(), rb.pose.as_array()
-    np.testing.assert_array_equal(pa[1:], pb[1:])
-    assert abs(pa[0] - pb[0]) < 0.35
+        assert str(ra.status) == str(rb.status)
+        np.testing.assert_array_equal(ra.points, rb.points)
+        np.testing.assert_array_equal(ra.action_units, rb.action_units)
+        pa, pb = ra.pose.as_array(), rb.pose.as_array()
+        np.testing.assert_array_equal(pa[1:], pb[1:])
+        assert abs(pa[0] - pb[0]) < 0.35
+        if b._pitch_offset is None or len(gaps) < n_cal:
+            gaps.append(pa[0])
+            same += pa[0] == pb[0]
+        else:
+            differ += pa[0] != pb[0]
+    assert str(rb.status) == "tracking" and b._pitch_offset is not None
+    assert same == len(gaps) and differ > 0  # the cascade's pitch, then the rigid one's
+    assert abs(b._pitch_offset) < 0.35
 
 
 def test_face_frame_refuses_a_pose_out_of_range():
