@@ -28,13 +28,10 @@ Run::
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
 from itertools import combinations
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -42,14 +39,19 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from bench_peers import Peer, log  # noqa: E402
-from eval_heldout import SEMANTIC15  # noqa: E402
+from eval_heldout import (  # noqa: E402
+    SEMANTIC15,
+    bench_parser,
+    parse_models,
+    parse_or_print,
+    save_run,
+)
 from eval_pose import CLIPS  # noqa: E402
 from mediapipe68 import mapping, to68  # noqa: E402
 
 from service import settings  # noqa: E402
 from service.core.detect import landmark_box  # noqa: E402
-from service.core.model import load_model  # noqa: E402
-from service.core.tracker import Tracker, TrackerOptions  # noqa: E402
+from service.core.tracker import Tracker  # noqa: E402
 from service.core.video import read_frames  # noqa: E402
 
 
@@ -162,23 +164,13 @@ def tables(res: dict) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--models", nargs="+", default=[f"current={settings.default_model_path()}"],
-                    help="name=path.npz[:nofine] ...")
+    ap = bench_parser("agreement.json")
+    ap.description = __doc__.splitlines()[0]
     ap.add_argument("--max-frames", type=int, default=None, help="per clip")
-    ap.add_argument("--out", type=Path, default=ROOT / "out" / "agreement.json")
-    ap.add_argument("--tables-from", type=Path, default=None)
-    args = ap.parse_args(argv)
-    if args.tables_from:
-        print(tables(json.loads(args.tables_from.read_text())))
+    args = parse_or_print(ap, argv, tables)
+    if args is None:
         return 0
-    cv2.setNumThreads(1)
-    models = {}
-    for spec in args.models:
-        name, path = spec.split("=", 1)
-        path, _, flag = path.partition(":")
-        models[name] = (load_model(Path(path), accept_older=True),
-                        TrackerOptions(fine_landmarks=flag != "nofine"))
+    models = parse_models(args.models)
     data = settings.data_dir()
     peer = Peer()
     if "mediapipe" not in peer.info:
@@ -193,10 +185,7 @@ def main(argv=None) -> int:
         log(f"{clip}: " + ", ".join(f"{k} {v['offset_free']:.4f}"
                                     for k, v in r["pairs"].items()))
     peer.close()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(res, indent=1))
-    print(tables(res))
-    return 0
+    return save_run(args.out, res, tables)
 
 
 if __name__ == "__main__":

@@ -403,36 +403,69 @@ def tables(res: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def bench_parser(out_name: str) -> argparse.ArgumentParser:
+    """The benchmarks' common arguments: ``--models`` (:func:`parse_models`), ``--out``,
+    ``--tables-from`` (print a saved run's tables)."""
+    ap = argparse.ArgumentParser()
     ap.add_argument("--models", nargs="+", default=[f"current={settings.default_model_path()}"],
                     help="name=path.npz[:norefine][,nocal][,nofine][,cascade] ...")
-    ap.add_argument("--limit", type=int, default=None, help="first N faces of each set")
-    ap.add_argument("--n-synth", type=int, default=8)
-    ap.add_argument("--n-frames", type=int, default=150)
-    ap.add_argument("--out", type=Path, default=ROOT / "out" / "heldout.json")
+    ap.add_argument("--out", type=Path, default=ROOT / "out" / out_name)
     ap.add_argument("--tables-from", type=Path, default=None)
-    ap.add_argument("--sections", default="stills,synth,timing")
+    return ap
+
+
+def parse_or_print(ap: argparse.ArgumentParser, argv, tables) -> argparse.Namespace | None:
+    """Parsed arguments for a run (one OpenCV thread); None when ``--tables-from`` printed
+    a saved run's tables instead."""
     args = ap.parse_args(argv)
     if args.tables_from:
         print(tables(json.loads(args.tables_from.read_text())))
-        return 0
+        return None
     cv2.setNumThreads(1)
+    return args
+
+
+def save_run(out: Path, res: dict, tables) -> int:
+    """Write a run's results to ``out`` (JSON) and print its tables; the exit status."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=1))
+    print(tables(res))
+    return 0
+
+
+def parse_models(specs: list[str]) -> dict:
+    """``name=path.npz[:flag,...]`` -> ``{name: (model, TrackerOptions)}``.
+
+    Ablations of the same model: norefine reports the unrefined read-out, nofine the read-out
+    without the fine refinement, nocal never calibrates the person's shape units (they are
+    fitted afresh on every frame), cascade reports the cascade's own pitch
+    (``TrackerOptions(rigid_pitch=False)``).
+    """
     models = {}
-    for spec in args.models:
+    for spec in specs:
         name, path = spec.split("=", 1)
         path, _, flag = path.partition(":")
-        m = load_model(Path(path), accept_older=True)
-        # ablations of the same model: norefine reports the unrefined read-out, nofine the
-        # read-out without the fine refinement, nocal never calibrates the person's shape
-        # units (they are fitted afresh on every frame), cascade reports the cascade's own
-        # pitch (TrackerOptions(rigid_pitch=False))
         flags = set(flag.split(",")) if flag else set()
-        models[name] = (m, TrackerOptions(refine_landmarks="norefine" not in flags,
-                                          fine_landmarks="nofine" not in flags,
-                                          rigid_pitch="cascade" not in flags,
-                                          calibration_frames=0 if "nocal" in flags else
-                                          TrackerOptions().calibration_frames))
+        models[name] = (load_model(Path(path), accept_older=True),
+                        TrackerOptions(refine_landmarks="norefine" not in flags,
+                                       fine_landmarks="nofine" not in flags,
+                                       rigid_pitch="cascade" not in flags,
+                                       calibration_frames=0 if "nocal" in flags else
+                                       TrackerOptions().calibration_frames))
+    return models
+
+
+def main(argv=None) -> int:
+    ap = bench_parser("heldout.json")
+    ap.description = __doc__.splitlines()[0]
+    ap.add_argument("--limit", type=int, default=None, help="first N faces of each set")
+    ap.add_argument("--n-synth", type=int, default=8)
+    ap.add_argument("--n-frames", type=int, default=150)
+    ap.add_argument("--sections", default="stills,synth,timing")
+    args = parse_or_print(ap, argv, tables)
+    if args is None:
+        return 0
+    models = parse_models(args.models)
     anns = list(iter_heldout(settings.data_dir()))
     log(f"{len(anns)} held-out faces; models {list(models)}")
     peer = Peer()
@@ -452,10 +485,7 @@ def main(argv=None) -> int:
                                   np.random.default_rng(0))
     peer.close()
     log(f"done in {time.perf_counter() - t0:.0f} s")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(res, indent=1))
-    print(tables(res))
-    return 0
+    return save_run(args.out, res, tables)
 
 
 if __name__ == "__main__":

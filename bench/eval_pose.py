@@ -28,8 +28,6 @@ Run::
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -317,22 +315,19 @@ def tables(res: dict) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--models", nargs="+", default=[f"current={settings.default_model_path()}"],
-                    help="name=path.npz[:cascade|:decouple] ...")
+    from eval_heldout import bench_parser, parse_or_print, save_run
+
+    ap = bench_parser("pose.json")  # here --models flags are :cascade, :decouple, :joint[51]
+    ap.description = __doc__.splitlines()[0]
     ap.add_argument("--sections", default="synth,clips")
     ap.add_argument("--n-synth", type=int, default=8)
     ap.add_argument("--max-frames", type=int, default=None, help="per clip")
     ap.add_argument("--independent", choices=("mediapipe3d", "mediapipe", "dlib"),
                     default="mediapipe3d",
                     help="whose landmarks give the clips' independent pose")
-    ap.add_argument("--out", type=Path, default=ROOT / "out" / "pose.json")
-    ap.add_argument("--tables-from", type=Path, default=None)
-    args = ap.parse_args(argv)
-    if args.tables_from:
-        print(tables(json.loads(args.tables_from.read_text())))
+    args = parse_or_print(ap, argv, tables)
+    if args is None:
         return 0
-    cv2.setNumThreads(1)
     models = {}
     for spec in args.models:
         name, path = spec.split("=", 1)
@@ -356,10 +351,7 @@ def main(argv=None) -> int:
             peer.close()
     if "clips" in sections:
         res["clips"] = clips(models, args.max_frames, args.independent)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(res, indent=1))
-    print(tables(res))
-    return 0
+    return save_run(args.out, res, tables)
 
 
 if __name__ == "__main__":
