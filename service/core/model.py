@@ -198,6 +198,9 @@ class BuildOptions:
     fits: tuple | None = None  # precomputed (accepted, rejected) from fit_dataset
     degrade_fraction: float = 0.5  # crops given video-phone degradations (adaptations.degrade)
     expression_fraction: float = 0.3  # crops re-rendered with other action units, same pose
+    #: the re-rendered crops' markup moves with the warp (``synth.warp_points``), so the
+    #: landmark refinements train on them too
+    expression_points: bool = True
     refine: bool = True  # train the local landmark refinement (refine.py)
     #: the second, finer refinement's own face frame (None: no second refinement)
     fine_spec: FrameSpec | None = FINE_SPEC
@@ -323,7 +326,8 @@ def build_model(
     crops = make_crops(accepted, rng=rng, mirror_perm=perm, scale_range=options.crop_scale)
     n_expr = 0
     if options.expression_fraction > 0:
-        crops, n_expr = _expression_crops(crops, geom, au, options.expression_fraction, rng)
+        crops, n_expr = _expression_crops(crops, geom, au, options.expression_fraction, rng,
+                                          options.expression_points)
     n_deg = 0
     if options.degrade_fraction > 0:
         from .adaptations import degrade
@@ -438,17 +442,18 @@ def _banks_note(report: dict) -> str:
     return f" (per yaw range: {report['val_px_after_banks']:.2f} px)"
 
 
-def _expression_crops(crops, geom, au_fits, fraction, rng):
+def _expression_crops(crops, geom, au_fits, fraction, rng, move_points=False):
     """Re-render a share of the crops with changed action units and the same pose.
 
     The mesh's texture is warped from the fitted action units to new ones
     (``synth.render_expression``); the label is the same pose and shape with the new units.
     So the cascade sees expressions change while the head does not move: pitch is not what
     explains a smile. The changes are drawn per unit (each moved with probability 0.6, by
-    a normal step of 0.35) and kept within the 2nd-98th percentiles of the fits. Re-rendered
-    crops carry no markup points (the annotation does not move with the warp).
+    a normal step of 0.35) and kept within the 2nd-98th percentiles of the fits. With
+    ``move_points`` a crop's markup points move with the warp (``synth.warp_points``);
+    without, re-rendered crops carry none.
     """
-    from .synth import render_expression
+    from .synth import render_expression, warp_points
 
     lo, hi = np.percentile(au_fits, 2, axis=0), np.percentile(au_fits, 98, axis=0)
     n = 0
@@ -460,8 +465,11 @@ def _expression_crops(crops, geom, au_fits, fraction, rng):
         step = rng.normal(0.0, 0.35, len(lo)) * (rng.random(len(lo)) < 0.6)
         th[AU] = np.clip(c.theta[AU] + step, np.minimum(lo, c.theta[AU]),
                          np.maximum(hi, c.theta[AU]))
-        img = render_expression(c.image, geom.faces, geom.project(c.theta), geom.project(th))
-        out[i] = replace(c, image=img, theta=th, points=None)
+        src, dst = geom.project(c.theta), geom.project(th)
+        img = render_expression(c.image, geom.faces, src, dst)
+        pts = (warp_points(c.points, geom.faces, src, dst)
+               if move_points and c.points is not None else None)
+        out[i] = replace(c, image=img, theta=th, points=pts)
         n += 1
     return out, n
 

@@ -193,6 +193,29 @@ def render_expression(
     return out
 
 
+def warp_points(points: NDArray[np.float64], faces: NDArray[np.int64], src: NDArray[np.float64],
+                dst: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Points ``(P, 2)`` moved as :func:`render_expression` moves the texture under them.
+
+    Each point keeps its barycentric coordinates in the triangle of ``src`` that holds it
+    (outside the mesh: the triangle it is nearest to inside, by its most negative
+    coordinate), placed on that triangle of ``dst``.
+    """
+    a, b, c = (src[faces[:, k]] for k in range(3))  # (F, 2) each
+    v0, v1 = b - a, c - a
+    det = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
+    ok = np.abs(det) > 1e-9
+    det = np.where(ok, det, 1.0)
+    d = points[:, None, :] - a[None]  # (P, F, 2)
+    l1 = (d[..., 0] * v1[:, 1] - d[..., 1] * v1[:, 0]) / det
+    l2 = (v0[:, 0] * d[..., 1] - v0[:, 1] * d[..., 0]) / det
+    bary = np.stack([1.0 - l1 - l2, l1, l2], axis=2)  # (P, F, 3)
+    worst = np.where(ok, bary.min(axis=2), -np.inf)
+    k = np.argmax(worst, axis=1)  # inside (>= 0) where any triangle holds the point
+    w = bary[np.arange(len(points)), k]  # (P, 3)
+    return np.einsum("pk,pkd->pd", w, dst[faces[k]])
+
+
 #: Action-unit changes of :func:`expression_sequence`: (name, first frame, length, AU deltas in
 #: ``ActionUnit`` order). Each is a raised-cosine bump from and back to the resting face.
 EXPRESSION_SCHEDULE: tuple[tuple[str, int, int, tuple[float, ...]], ...] = (

@@ -18,7 +18,7 @@ from service.core.annotations import iter_dataset, iter_heldout, markup_targets
 from service.core.face import AU
 from service.core.fitting import fit_landmarks
 from service.core.refine import train_refiner
-from service.core.synth import expression_sequence, render_expression
+from service.core.synth import expression_sequence, render_expression, warp_points
 
 
 @pytest.fixture(scope="module")
@@ -64,6 +64,27 @@ def test_degrade_keeps_the_image_and_changes_it(lfpw_adaptation):
         out = degrade(img, rng)
         assert out.shape == img.shape and out.dtype == np.uint8
         assert np.abs(out.astype(int) - img).mean() > 0.3
+
+
+def test_warp_points_moves_the_markup_with_the_mesh(lfpw_adaptation, geom):
+    """The re-rendered crops' markup: where the whole mesh moves by one affine map, every
+    point (inside the mesh or not) moves by it; the jaw drop moves the lower lip and chin
+    down and leaves the eyes where they were."""
+    ad = lfpw_adaptation
+    src = geom.project(ad.theta)
+    np.testing.assert_allclose(warp_points(ad.ann.points, geom.faces, src, src), ad.ann.points,
+                               atol=1e-9)
+    a = np.array([[1.1, 0.2], [-0.1, 0.9]])
+    t = np.array([5.0, -3.0])
+    far = np.vstack([ad.ann.points, src.min(0) - 40.0])  # one point well outside the mesh
+    np.testing.assert_allclose(warp_points(far, geom.faces, src, src @ a.T + t), far @ a.T + t,
+                               atol=1e-6)
+    th = ad.theta.copy()
+    th[AU.start + 1] += 0.6  # jaw drop
+    moved = warp_points(ad.ann.points, geom.faces, src, geom.project(th)) - ad.ann.points
+    down = moved[:, 1] / ad.ann.iod
+    assert down[[57, 8]].min() > 0.05  # lower lip, chin
+    assert np.abs(moved[36:48]).max() / ad.ann.iod < 0.01  # eyes
 
 
 def test_render_expression_moves_only_the_mesh(lfpw_adaptation, geom):
