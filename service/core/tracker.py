@@ -39,6 +39,11 @@ __all__ = ["Tracker", "TrackerOptions", "Calibration", "Candidate"]
 Finder = Callable[[NDArray[np.uint8], int], list[Box]]
 
 
+#: Tracked frames over which the reported pitch fades from the cascade's to the rigid one
+#: once the rigid pitch's zero is known (``TrackerOptions.rigid_pitch``): 1 s at 25 fps.
+RIGID_FADE_FRAMES = 25
+
+
 @dataclass(frozen=True)
 class TrackerOptions:
     """Options of a tracker.
@@ -92,12 +97,13 @@ class TrackerOptions:
         pitch, which trades off against the mouth's action units. Its zero is the cascade's:
         the median of the cascade's pitch minus the rigid one over the first
         ``calibration_frames`` well-fitted frames is added (the cascade's pitch is reported
-        until then). The fit itself, its mesh and units are unchanged. On by default since
-        session 8 (BENCHMARKS.md, issue 10): on the renders with the head fixed, the pitch
-        error stays the cascade's (1.67 against 1.59 degrees) while the expressions move it
-        less (worst 4.7 against 6.2 degrees, |r| with every unit <= 0.15 against 0.22); on
-        the real clips its spread against MediaPipe's 3-D pose is lower on 4 of 5 (under 2
-        degrees on all five). Without a refinement it is the cascade's pitch.
+        until then, and the two are cross-faded over the next ``RIGID_FADE_FRAMES``). The
+        fit itself, its mesh and units are unchanged. On by default since session 8
+        (BENCHMARKS.md, issue 10): on the renders with the head fixed, the pitch error stays
+        the cascade's (1.58 against 1.56 degrees) while the expressions move it less (worst
+        4.3 against 6.2 degrees, |r| with every unit <= 0.14 against 0.24); on the real
+        clips its spread against MediaPipe's 3-D pose is lower on 4 of 5 (under 2 degrees on
+        all five). Without a refinement it is the cascade's pitch.
     decouple_pitch : bool
         Report the pitch less what the model's expression renders say the fit reads into it
         from the action units' change off the person's neutral face (``model.pitch_au``,
@@ -239,6 +245,7 @@ class Tracker:
     _pitch_offset: float | None = field(default=None, init=False, repr=False)
     _rigid_pts: tuple | None = field(default=None, init=False, repr=False)
     _rigid_last: float | None = field(default=None, init=False, repr=False)
+    _rigid_faded: int = field(default=0, init=False, repr=False)
     _status: TrackStatus = field(default=TrackStatus.DETECTING, init=False, repr=False)
     _n_searches: int = field(default=0, init=False, repr=False)
     #: Accepted detections per candidate source (``"combined"``, ``"cascade"``, ...).
@@ -330,6 +337,7 @@ class Tracker:
         self._su_samples.clear()
         self._pitch_gaps.clear()
         self._pitch_offset = None
+        self._rigid_faded = 0
 
     def reset(self) -> None:
         """Forget the face and the timestamps (the calibration is kept)."""
@@ -641,7 +649,10 @@ class Tracker:
             if len(self._pitch_gaps) >= max(1, self.options.calibration_frames):
                 self._pitch_offset = float(np.median(self._pitch_gaps))
             return pose
-        pose[0] = p[0] + self._pitch_offset
+        # then a cross-fade over RIGID_FADE_FRAMES tracked frames: the head does not jump
+        w = min(1.0, self._rigid_faded / RIGID_FADE_FRAMES)
+        self._rigid_faded += 1
+        pose[0] = th[0] + w * (p[0] + self._pitch_offset - th[0])
         return pose
 
     def _result(self, status: TrackStatus, ts: int, th: NDArray[np.float64], err: float,
