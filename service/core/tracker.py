@@ -100,8 +100,8 @@ class TrackerOptions:
         until then, and the two are cross-faded over the next ``RIGID_FADE_FRAMES``). The
         fit itself, its mesh and units are unchanged. On by default since session 8
         (BENCHMARKS.md, issue 10): on the renders with the head fixed, the pitch error stays
-        the cascade's (1.58 against 1.56 degrees) while the expressions move it less (worst
-        4.3 against 6.2 degrees, |r| with every unit <= 0.14 against 0.24); on the real
+        the cascade's (1.57 against 1.56 degrees) while the expressions move it less (worst
+        4.3 against 6.2 degrees, |r| with every unit <= 0.18 against 0.24); on the real
         clips its spread against MediaPipe's 3-D pose is lower on 4 of 5 (under 2 degrees on
         all five). Without a refinement it is the cascade's pitch.
     decouple_pitch : bool
