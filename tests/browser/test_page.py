@@ -102,10 +102,27 @@ def fba_from_page(page) -> tuple[bytes, int]:
         " for (let i = 0; i < b.length; i += 8192)"
         "   s += String.fromCharCode(...b.subarray(i, i + 8192));"
         " return [btoa(s), facetrack.session.stats.nPlanes,"
-        "         facetrack.lastReplyTs - facetrack.firstReplyTs]; })()"
+        "         facetrack.lastReplyTs - facetrack.firstReplyTs, facetrack.replyTs.slice()]; })()"
     )
     fba_from_page.span_ms = got[2]
+    fba_from_page.reply_ts = got[3]
     return base64.b64decode(got[0]), got[1]
+
+
+def expected_pts(timestamps: list[int], frame_rate: float) -> list[float]:
+    """Each frame's decoder time by docs/protocol.md "The stream clock": time 0 at the first
+    frame; a frame ``g >= 1`` slots (rounded) after the next free one takes the slot ``g``
+    periods on (a repeat plane skips the rest); an earlier one takes the next free slot, one
+    period after the last (a skip cannot be negative)."""
+    period = 1000.0 / frame_rate
+    out, nxt = [], 0.0
+    for ts in timestamps:
+        t = ts - timestamps[0]
+        gap = round((t - nxt) / period)
+        slot = nxt + gap * period if gap >= 1 else nxt
+        out.append(slot)
+        nxt = slot + period
+    return out
 
 
 def test_page_tracks_a_face_and_plays_it_at_the_far_end(serve, new_page):
@@ -141,9 +158,14 @@ def test_page_tracks_a_face_and_plays_it_at_the_far_end(serve, new_page):
     lines = page.evaluate("facetrack.fbaLines.slice()")  # read after the bytes: maybe more
     py_lines = format_frames(frames).splitlines()
     assert lines[: len(py_lines)] == py_lines
-    # the stream clock: the last frame plays at its capture time (within a frame period)
-    span = fba_from_page.span_ms
-    assert abs(frames[-1].pts_ms - span) <= 40, (frames[-1].pts_ms, span)
+    # the stream clock: the last frame plays at the time the clock's rule gives its capture
+    # time (within half a period of it, later only where frames came faster than fps), and
+    # never more than half a period after it
+    span, ts = fba_from_page.span_ms, fba_from_page.reply_ts
+    assert ts[-1] - ts[0] == span
+    want = expected_pts(ts, frames[-1].frame_rate)[-1]
+    assert abs(frames[-1].pts_ms - want) <= 1, (frames[-1].pts_ms, want, span)
+    assert frames[-1].pts_ms >= span - 20 - 1, (frames[-1].pts_ms, span)
     assert sum(1 for f in frames if f.faps and any(f.faps.values())) > 30
     page.evaluate("facetrackStop()")
     wait_for(page, "facetrack.session.endReply !== null", 20, "the end reply")

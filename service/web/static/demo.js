@@ -24,6 +24,7 @@ const state = (window.facetrack = {
   ownLatencies: [], // frame sent -> reply, ms
   captureToSend: [], // camera frame -> JPEG sent, ms
   fbaLines: [], // with ?record=1: every FBA frame the page decoded, in the test-vector format
+  replyTs: [], // with ?record=1: every frame reply's timestamp_ms (the FBA stream's frames)
   session: null, watcher: null, model: null, connected: false, closed: null,
 });
 
@@ -261,7 +262,10 @@ function startSession() {
   session.addEventListener("error", (e) => log(`${e.detail.code}: ${e.detail.message}`));
   session.addEventListener("frame", (e) => {
     const { reply, fbaFrame, fbaFrames, sentAt } = e.detail;
-    if (record) state.fbaLines.push(...fbaFrames.map(formatFrame)); // tests: the page's decode
+    if (record) {
+      state.fbaLines.push(...fbaFrames.map(formatFrame)); // tests: the page's decode
+      state.replyTs.push(reply.timestamp_ms);
+    }
     state.nReplies += 1;
     state.status = reply.status;
     state.lastReplyFaps = reply.faps || null;
