@@ -77,7 +77,7 @@ def track_clip(models: dict, peer, mp68: dict, frames: list) -> dict[str, np.nda
             if str(r.status) == "tracking":
                 out[n][k] = r.landmarks
         peer.image(f)
-        mesh, _ = peer.mesh("video", key=str(id(frames)), reset=k == 0)
+        mesh, _ = peer.mesh("video", key="clip", reset=k == 0)
         if mesh is not None:
             out["mediapipe"][k] = to68(mesh, mp68)
         box = _dlib_box(peer, prev)

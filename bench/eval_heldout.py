@@ -264,7 +264,7 @@ def eval_synth(models: dict, anns, peer, n_seq: int, n_frames: int, rng,
                 res["dlib_prev"][si, k] = aligned_residual(p, fr.points)
                 prev = p
             if mp68:  # FaceMesh as an app runs it on video: its own tracking graph
-                mesh, t = peer.mesh("video", key=f"synth{si}", reset=k == 0)
+                mesh, t = peer.mesh("video", key="synth", reset=k == 0)
                 ms["mediapipe_video"].append(t)
                 if mesh is not None:
                     res["mediapipe_video"][si, k] = aligned_residual(to68(mesh, mp68),

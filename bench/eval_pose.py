@@ -95,7 +95,7 @@ def synth(models: dict, n_seq: int, rng, peer=None) -> dict:
             if name == "mediapipe3d":  # FaceMesh in its tracking mode, 3-D Procrustes pose
                 for k, f in enumerate(frames):
                     peer.image(f.image)
-                    mesh, _ = peer.mesh("video", key=f"expr{si}", reset=k == 0)
+                    mesh, _ = peer.mesh("video", key="expr", reset=k == 0)
                     if mesh is not None:
                         pose[k, :3] = pose3d(mesh, mp)
             else:
@@ -210,7 +210,7 @@ def clips(models: dict, max_frames: int | None, independent: str = "mediapipe") 
         for k, f in enumerate(frames):
             peer.image(f)
             if mp68 is not None:  # FaceMesh in its tracking mode, read as iBUG points
-                mesh, _ = peer.mesh("video", key=clip, reset=k == 0)
+                mesh, _ = peer.mesh("video", key="clip", reset=k == 0)
                 if mesh is None:
                     continue
                 if canon is not None:  # its 3-D mesh's rotation

@@ -603,6 +603,10 @@ class Tracker:
             return False
         return -0.5 * s < th[3] < w + 0.5 * s and -0.5 * s < th[4] < h + 0.5 * s
 
+    def _fits_well(self, err: float) -> bool:
+        """A fit good enough to calibrate on (shape units, the rigid pitch's zero)."""
+        return err <= 0.8 * self.error_threshold
+
     def _accept(self, th: NDArray[np.float64], err: float,
                 lms: NDArray[np.float64] | None = None) -> None:
         self._theta = th
@@ -612,7 +616,7 @@ class Tracker:
         if self._su is None and n_cal > 0:
             # well-fitted frames calibrate the person: the median over them is robust to
             # the expressions among them
-            if err <= 0.8 * self.error_threshold:
+            if self._fits_well(err):
                 self._su_samples.append(th.copy())
             if len(self._su_samples) >= n_cal:
                 samples = np.stack(self._su_samples)
@@ -644,7 +648,7 @@ class Tracker:
             return pose
         self._rigid_last = float(p[0])
         if self._pitch_offset is None:  # the cascade's pitch until the zero is known
-            if err <= 0.8 * self.error_threshold:
+            if self._fits_well(err):
                 self._pitch_gaps.append(float(th[0] - p[0]))
             if len(self._pitch_gaps) >= max(1, self.options.calibration_frames):
                 self._pitch_offset = float(np.median(self._pitch_gaps))
