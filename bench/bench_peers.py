@@ -36,6 +36,17 @@ EVAL_SOURCES = ("helen_test", "helen_subset")
 IMM_PERSONS = tuple(f"imm{i}" for i in range(31, 41))
 
 
+#: Largest CANDIDE-3 fit residual (over the IOD) of a still rendered as a synthetic sequence:
+#: a render's ground truth is its fit, so the benchmarks keep the stills they had while
+#: training rejected fits above this too (it accepts up to ``MAX_FIT_RESIDUAL`` since).
+SYNTH_MAX_RESIDUAL = 0.08
+
+
+def render_stills(accepted: list, n: int, keep=lambda ad: True) -> list:
+    """The first ``n`` of ``accepted`` (``fit_dataset``) fitted within SYNTH_MAX_RESIDUAL."""
+    return [ad for ad in accepted if ad.residual <= SYNTH_MAX_RESIDUAL and keep(ad)][:n]
+
+
 def log(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
@@ -428,7 +439,7 @@ def eval_synth(model, anns, peer, n_seq: int, n_frames: int, hog_rel, rng) -> di
     accepted, _ = fit_dataset(
         data, data / "candide3" / "candide3.wfm", n_workers=1, anns=[pool[i] for i in pick]
     )
-    stills = accepted[:n_seq]
+    stills = render_stills(accepted, n_seq)
     # fallback (e.g. --limit runs on IMM only): the relation measured on all HELEN-test stills
     rel = np.asarray(hog_rel if hog_rel is not None else (0.0, -0.085, 1.03, 1.03))
     meths = ("ours_track", "dlib_prev", "dlib_haar")

@@ -29,6 +29,9 @@ import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from bench_peers import render_stills  # noqa: E402
 
 from service import settings  # noqa: E402
 from service.core.model import ensure_model, load_model  # noqa: E402
@@ -91,7 +94,7 @@ def synth(model, n_seq: int, options: TrackerOptions) -> dict:
     accepted, _ = fit_dataset(data, data / "candide3" / "candide3.wfm", n_workers=1,
                               anns=[anns[i] for i in pick])  # fmt: skip
     err = {"full": [], "half": []}
-    for si, ad in enumerate(accepted[:n_seq]):
+    for si, ad in enumerate(render_stills(accepted, n_seq)):
         img = cv2.imread(str(ad.ann.image_path), cv2.IMREAD_COLOR)
         a, b = Tracker(model, options), Tracker(model, options)
         for fr in synthetic_sequence(img, ad.ann.points, ad.theta,

@@ -49,7 +49,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from bench_peers import INNER49, Peer, log, ltrb  # noqa: E402
+from bench_peers import INNER49, Peer, log, ltrb, render_stills  # noqa: E402
 from mediapipe68 import mapping as mediapipe_mapping  # noqa: E402
 from mediapipe68 import to68  # noqa: E402
 
@@ -228,7 +228,7 @@ def eval_synth(models: dict, anns, peer, n_seq: int, n_frames: int, rng,
     pick = rng.choice(len(pool), size=min(3 * n_seq, len(pool)), replace=False)
     accepted, _ = fit_dataset(data, data / "candide3" / "candide3.wfm", n_workers=1,
                               anns=[pool[i] for i in pick])
-    stills = accepted[:n_seq]
+    stills = render_stills(accepted, n_seq)
     mp68 = _mediapipe_map(peer)
     meths = [*models, "dlib_prev"] + (["mediapipe_video"] if mp68 else [])
     res = {m: np.full((len(stills), n_frames, 68, 2), np.nan) for m in meths}
@@ -408,7 +408,7 @@ def bench_parser(out_name: str) -> argparse.ArgumentParser:
     ``--tables-from`` (print a saved run's tables)."""
     ap = argparse.ArgumentParser()
     ap.add_argument("--models", nargs="+", default=[f"current={settings.default_model_path()}"],
-                    help="name=path.npz[:norefine][,nocal][,nofine][,cascade] ...")
+                    help="name=path.npz[:norefine][,nocal][,nofine][,cascade][,iterK] ...")
     ap.add_argument("--out", type=Path, default=ROOT / "out" / out_name)
     ap.add_argument("--tables-from", type=Path, default=None)
     return ap
@@ -439,15 +439,19 @@ def parse_models(specs: list[str]) -> dict:
     Ablations of the same model: norefine reports the unrefined read-out, nofine the read-out
     without the fine refinement, nocal never calibrates the person's shape units (they are
     fitted afresh on every frame), cascade reports the cascade's own pitch
-    (``TrackerOptions(rigid_pitch=False)``).
+    (``TrackerOptions(rigid_pitch=False)``), iterK iterates the cascade's last stage K more
+    times (``TrackerOptions(extra_iterations=K)``; the default's is 2).
     """
     models = {}
     for spec in specs:
         name, path = spec.split("=", 1)
         path, _, flag = path.partition(":")
         flags = set(flag.split(",")) if flag else set()
+        iters = [int(f[4:]) for f in flags if f.startswith("iter") and f[4:].isdigit()]
         models[name] = (load_model(Path(path), accept_older=True),
-                        TrackerOptions(refine_landmarks="norefine" not in flags,
+                        TrackerOptions(extra_iterations=iters[0] if iters else
+                                       TrackerOptions().extra_iterations,
+                                       refine_landmarks="norefine" not in flags,
                                        fine_landmarks="nofine" not in flags,
                                        rigid_pitch="cascade" not in flags,
                                        calibration_frames=0 if "nocal" in flags else

@@ -38,7 +38,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from bench_peers import log  # noqa: E402
+from bench_peers import log, render_stills  # noqa: E402
 
 from service import settings  # noqa: E402
 from service.core.face import AU, N_POSE  # noqa: E402
@@ -72,7 +72,7 @@ def synth(models: dict, n_seq: int, rng, peer=None) -> dict:
     pick = rng.choice(len(anns), size=min(6 * n_seq, len(anns)), replace=False)
     acc, _ = fit_dataset(data, data / "candide3" / "candide3.wfm", n_workers=1,
                          anns=[anns[i] for i in pick])
-    stills = [a for a in acc if abs(a.theta[0]) < 0.3 and abs(a.theta[1]) < 0.35][:n_seq]
+    stills = render_stills(acc, n_seq, lambda a: abs(a.theta[0]) < 0.3 and abs(a.theta[1]) < 0.35)
     geom = next(iter(models.values()))[0].geom
     out: dict = {"n_sequences": len(stills), "stills": [a.ann.image_path.name for a in stills]}
     mp = None
@@ -317,7 +317,7 @@ def tables(res: dict) -> str:
 def main(argv=None) -> int:
     from eval_heldout import bench_parser, parse_or_print, save_run
 
-    ap = bench_parser("pose.json")  # here --models flags are :cascade, :decouple, :joint[51]
+    ap = bench_parser("pose.json")  # --models flags here: cascade, decouple, joint[51], iterK
     ap.description = __doc__.splitlines()[0]
     ap.add_argument("--sections", default="synth,clips")
     ap.add_argument("--n-synth", type=int, default=8)
@@ -332,14 +332,19 @@ def main(argv=None) -> int:
     for spec in args.models:
         name, path = spec.split("=", 1)
         path, _, flag = path.partition(":")
+        flags = set(flag.split(",")) if flag else set()
         m = load_model(Path(path), accept_older=True)
         # rigid / cascade: the same model reporting the rigid points' pitch (the default,
         # TrackerOptions.rigid_pitch) / the cascade's own; decouple: less its learnt
-        # pitch/expression coupling (TrackerOptions.decouple_pitch)
-        if flag.startswith("joint"):
-            JOINT[name] = np.arange(17, 68) if flag == "joint51" else np.arange(68)
-        models[name] = (m, TrackerOptions(rigid_pitch=flag != "cascade",
-                                          decouple_pitch=flag == "decouple"))
+        # pitch/expression coupling (TrackerOptions.decouple_pitch); iterK: the cascade's last
+        # stage K more times (TrackerOptions.extra_iterations)
+        if flags & {"joint", "joint51"}:
+            JOINT[name] = np.arange(17, 68) if "joint51" in flags else np.arange(68)
+        iters = [int(f[4:]) for f in flags if f.startswith("iter") and f[4:].isdigit()]
+        models[name] = (m, TrackerOptions(rigid_pitch="cascade" not in flags,
+                                          decouple_pitch="decouple" in flags,
+                                          extra_iterations=iters[0] if iters else
+                                          TrackerOptions().extra_iterations))
     res: dict = {"command": " ".join(sys.argv)}
     sections = set(args.sections.split(","))
     if "synth" in sections:

@@ -37,7 +37,11 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: Fits whose weighted RMS point residual exceeds this fraction of the IOD are rejected.
+#: Fits whose weighted RMS point residual exceeds this fraction of the IOD are rejected
+#: (179 of 2,567 faces, most just over it, median 0.089; many are the rare ones, a quarter
+#: of the wide-open mouths and the strongest yaws). Measured at 0.11 (20 rejected): held-out
+#: stills' failures and open mouths better, the typical closed-mouth face and the synthetic
+#: video worse (BENCHMARKS.md, issue 10 session 9), so it stays.
 MAX_FIT_RESIDUAL = 0.08
 #: Faces smaller than this inter-ocular distance (pixels) are rejected.
 MIN_IOD = 18.0

@@ -109,6 +109,10 @@ class ActiveModel:
         Population statistics of the shape units over the training fits.
     au_lo, au_hi : ndarray of shape (7,), float64
         Range of the action units over the training fits (1st/99th percentiles).
+    au_min, au_max : ndarray of shape (7,), float64, or None
+        Their whole range over the training fits: what the tracker clips a fit's units to
+        (the 99th percentile of the jaw drop, 0.94, is half a wide-open mouth's 1.6). None in
+        older models: the tracker clips to ``au_lo``, ``au_hi`` then.
     box_to_pose : ndarray of shape (3,), float64
         ``(dx, dy, k)``: a landmark box (centre, width) maps to ``tx = x + dx * w``,
         ``ty = y + dy * w``, ``scale = k * w``.
@@ -155,6 +159,16 @@ class ActiveModel:
     fine_spec: FrameSpec | None = None
     fine_points: NDArray[np.int64] | None = None
     pitch_au: NDArray[np.float64] | None = None
+    au_min: NDArray[np.float64] | None = None
+    au_max: NDArray[np.float64] | None = None
+
+    def iterated_stages(self, extra: int) -> tuple[SdmStage, ...]:
+        """The stages with the last one ``extra`` more times (one tuple per ``extra``, kept)."""
+        cache = self.__dict__.setdefault("_iterated", {})
+        got = cache.get(extra)
+        if got is None:
+            got = cache[extra] = self.stages + (self.stages[-1],) * extra
+        return got
 
     @property
     def lgeom(self) -> FaceGeometry:
@@ -210,6 +224,14 @@ class BuildOptions:
     #: training crops' pixels per model unit (the data's faces go up to ~100: the fine frame's
     #: 75 needs crops that have it; the cascade frame's 50 is cut from them by pyrDown)
     crop_scale: tuple[float, float] = (28.0, 110.0)
+    #: faces whose inner lips part by more than ``open_mouth_gap`` (:func:`open_mouth_gap`)
+    #: are cut ``open_mouth_copies`` times (each a crop of its own: scale, degradation,
+    #: re-render, cascade starts). They are 3 % of the training markups and 8 % of the held-out
+    #: ones, where they make half of the failed fits. Measured at 6 (BENCHMARKS.md, issue 10
+    #: session 9): a third fewer failed held-out stills, the open mouths 0.091 -> 0.074, but
+    #: the closed ones and the synthetic video 2-4 % worse; off (1) by default
+    open_mouth_gap: float = 0.2
+    open_mouth_copies: int = 1
     max_images: int | None = None  # a seeded subsample of the faces (quick experiments)
 
 
@@ -231,15 +253,16 @@ def _box_to_pose(adaptations: list[Adaptation]) -> NDArray[np.float64]:
 
 
 def _cached_fits(data: Path, wfm: Path, anns, n_workers: int, progress):
-    """``fit_dataset`` with an on-disk cache keyed by the markups and the fitting code."""
+    """``fit_dataset`` with an on-disk cache keyed by the markups, fitting code and limits."""
     import pickle
 
+    from . import adaptations, fitting
     from . import annotations as ann_mod
-    from . import fitting
 
     h = hashlib.sha256()
     for src in (fitting.__file__, ann_mod.__file__, wfm):
         h.update(Path(src).read_bytes())
+    h.update(repr((adaptations.MAX_FIT_RESIDUAL, adaptations.MIN_IOD)).encode())
     for a in anns:
         h.update(str(a.image_path).encode())
         h.update(np.round(a.points, 3).tobytes())
@@ -323,7 +346,9 @@ def build_model(
     au = np.stack([a.theta[AU] for a in accepted])
     su_mean = mean_shape(accepted)
     perm = mirror_permutation(geom)
-    crops = make_crops(accepted, rng=rng, mirror_perm=perm, scale_range=options.crop_scale)
+    opened = [ad for ad in accepted if open_mouth_gap(ad.ann) > options.open_mouth_gap]
+    crops = make_crops(accepted + opened * max(0, options.open_mouth_copies - 1), rng=rng,
+                       mirror_perm=perm, scale_range=options.crop_scale)
     n_expr = 0
     if options.expression_fraction > 0:
         crops, n_expr = _expression_crops(crops, geom, au, options.expression_fraction, rng,
@@ -338,7 +363,8 @@ def build_model(
                 n_deg += 1
     greys = [to_grey(c.image) for c in crops]
     say(f"training crops: {len(crops)} (with mirrored faces; {n_expr} re-rendered with other "
-        f"action units, {n_deg} degraded)")
+        f"action units, {n_deg} degraded; {len(opened)} open-mouth faces cut "
+        f"{options.open_mouth_copies} times)")
     from .markup import train_markup_head
 
     heads = {}
@@ -403,6 +429,7 @@ def build_model(
         "fine_report": fine_report,
         "quality_report": q_report,
         "n_degraded": n_deg,
+        "n_open_mouth": len(opened),
         "n_expression_rendered": n_expr,
         "sources": _count_sources(accepted),
         "seconds": {"fit": round(t_fit, 1), "sdm": round(t_sdm, 1), "paper": round(t_paper, 1),
@@ -424,6 +451,8 @@ def build_model(
         su_sd=_ro(su.std(0)),
         au_lo=_ro(np.percentile(au, 1, axis=0)),
         au_hi=_ro(np.percentile(au, 99, axis=0)),
+        au_min=_ro(au.min(0)),
+        au_max=_ro(au.max(0)),
         box_to_pose=_ro(_box_to_pose(accepted)),
         error_threshold=threshold,
         info=info,
@@ -472,6 +501,17 @@ def _expression_crops(crops, geom, au_fits, fraction, rng, move_points=False):
         out[i] = replace(c, image=img, theta=th, points=pts)
         n += 1
     return out, n
+
+
+def open_mouth_gap(ann) -> float:
+    """How far the inner lips part, over the IOD; 0 for other markups.
+
+    The distance between the means of the upper (iBUG 61-63) and the lower inner lip (65-67).
+    """
+    if ann.markup.name != "ibug68":
+        return 0.0
+    p = ann.points
+    return float(np.linalg.norm(p[65:68].mean(0) - p[61:64].mean(0)) / ann.iod)
 
 
 def _count_sources(adaptations: list[Adaptation]) -> dict[str, int]:
@@ -688,6 +728,8 @@ def save_model(model: ActiveModel, path: Path) -> None:
         arrays["fine_points"] = model.fine_points
     if model.pitch_au is not None:
         arrays["pitch_au"] = model.pitch_au
+    if model.au_min is not None and model.au_max is not None:
+        arrays["au_min"], arrays["au_max"] = model.au_min, model.au_max
     for name, head in model.heads.items():
         arrays[f"head_{name}_anchors"] = head.anchors
         arrays[f"head_{name}_offsets"] = head.offsets
@@ -828,6 +870,8 @@ def load_model(path: Path, *, with_skin: bool = True, accept_older: bool = False
         fine_spec=fine_spec,
         fine_points=fine_points,
         pitch_au=a.get("pitch_au"),
+        au_min=a.get("au_min"),
+        au_max=a.get("au_max"),
         skin=_skin_model() if with_skin else None,
     )
 

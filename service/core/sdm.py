@@ -440,18 +440,20 @@ def quantise_rows(w: NDArray[np.float32]) -> tuple[NDArray[np.int16], NDArray[np
 def _stacked(stages: Sequence[SdmStage]) -> _Stacked:
     """The stages' weights in one contiguous array, as int16 rows and their scales.
 
-    Built once per cascade and kept on its first stage, like the stages' other cached arrays.
+    Built once per cascade and kept on its first stage, like the stages' other cached arrays
+    (one per sequence of stages: a tracker may iterate the last one, ``Tracker._stages``).
     """
     ids = tuple(id(s) for s in stages)
-    got = stages[0].__dict__.get("_stacked")
-    if got is None or got.ids != ids:
+    kept = stages[0].__dict__.setdefault("_stacked", {})
+    got = kept.get(ids)
+    if got is None:
         q, scale = quantise_rows(np.stack([s.weights_t for s in stages]).astype(np.float32))
         got = _Stacked(ids, np.ascontiguousarray(np.stack([s.offset for s in stages]),
                                                  dtype=np.float32),
                        np.ascontiguousarray(q), np.ascontiguousarray(scale))
         for a in (got.offsets, got.weights_q, got.weights_scale):
             a.setflags(write=False)
-        stages[0].__dict__["_stacked"] = got
+        kept[ids] = got
     return got
 
 

@@ -64,6 +64,15 @@ class TrackerOptions:
         Detector candidates tried per re-detection.
     refine_passes : int
         Extra cascade passes after a detection start.
+    extra_iterations : int
+        The cascade's last stage applied this many more times to its own output, on the same
+        face frame, in every fit. Trained stages after the fourth learn nothing (their
+        training residuals are those of faces the cascade was trained on), while iterating
+        the last map keeps descending on people it never saw. Two more (the default, session
+        9, BENCHMARKS.md issue 10): synthetic video of held-out people 0.0413 -> 0.0403 mean
+        error, 0.0062 -> 0.0052 offset-free; held-out stills 0.0488 -> 0.0484 (with the
+        action units' wider clip); real clips' motion closer to MediaPipe's and dlib's on 4 of
+        5. Each costs one stage's descriptors and update on the frame already made.
     detector : str
         ``"combined"`` (skin colour + Haar cascade + motion, ``detect.FaceFinder``) or
         ``"cascade"`` (Haar cascade only).
@@ -120,6 +129,7 @@ class TrackerOptions:
     lost_after_frames: int = 10
     max_candidates: int = 3
     refine_passes: int = 1
+    extra_iterations: int = 2
     min_scale_px: float = 8.0
     detector: str = "combined"
     start_scales: tuple[float, ...] = (0.85, 1.0, 1.18)
@@ -142,6 +152,8 @@ class TrackerOptions:
             raise ValueError("calibration_frames >= 0, max_bad_frames and lost_after_frames >= 1")
         if self.max_detect_side < 48:
             raise ValueError(f"max_detect_side must be >= 48, got {self.max_detect_side}")
+        if self.extra_iterations < 0:
+            raise ValueError(f"extra_iterations must be >= 0, got {self.extra_iterations}")
 
 
 @dataclass(frozen=True)
@@ -268,6 +280,11 @@ class Tracker:
                 self.finder = FaceFinder(self.model.skin).candidates  # type: ignore[arg-type]
             else:
                 self.finder = cascade_finder
+
+    @property
+    def _stages(self) -> tuple:
+        """The cascade as fitted: the model's stages, its last ``extra_iterations`` more times."""
+        return self.model.iterated_stages(self.options.extra_iterations)
 
     # -- public API ------------------------------------------------------------------------
 
@@ -507,21 +524,22 @@ class Tracker:
             res = search(aam, image, m.geom, th0, au_lo=m.au_lo, au_hi=m.au_hi)
             return res.theta, res.error, res.n_iters, None
         fixed = self._su is not None
-        th, phi, frame = run_cascade(image, m.lgeom, m.spec, m.stages, theta0, fixed_su=fixed,
-                                     return_frame=True, image_scale=scale)
-        th[AU] = np.clip(th[AU], m.au_lo, m.au_hi)
+        th, phi, frame = run_cascade(image, m.lgeom, m.spec, self._stages, theta0,
+                                     fixed_su=fixed, return_frame=True, image_scale=scale)
+        th[AU] = np.clip(th[AU], m.au_lo if m.au_min is None else m.au_min,
+                         m.au_hi if m.au_max is None else m.au_max)
         lim = 3.0 * m.su_sd
         th[SU] = np.clip(th[SU], m.su_mean - lim, m.su_mean + lim)
         head = m.heads.get("ibug68")
         if m.refiner is None or head is None:
-            return th, m.quality.predict(phi), len(m.stages), None
+            return th, m.quality.predict(phi), len(self._stages), None
         verts, pts, lms0, lms, lengths = refine_tail(m.refiner, frame[0], m.spec, frame[1], th,
                                                      m.geom, head)
         self._readout = (th, verts, pts, lms0)  # _result reuses it for the same parameters
         err = m.quality.predict(phi, lengths)
         if not self.options.refine_landmarks:
-            return th, err, len(m.stages), None
-        return th, err, len(m.stages), self._fine(image, scale, th, lms) if fine else lms
+            return th, err, len(self._stages), None
+        return th, err, len(self._stages), self._fine(image, scale, th, lms) if fine else lms
 
     def _fine(self, image: NDArray[np.uint8], scale: int, th: NDArray[np.float64],
               lms: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -48,6 +48,32 @@ def test_descent_recovers_known_perturbations(model, rendered, geom):
     assert np.mean(errs) < 0.05, errs
 
 
+def test_iterating_the_last_stage_descends_further(model, lfpw_test_faces):
+    """The tracker's cascade is the model's with its last stage applied ``extra_iterations``
+    more times, on the same frame; the same tuple (and compiled weights) serves every fit.
+    On people no model saw, the mesh's read-out of the markup ends nearer the annotation
+    after the two extra iterations than after the four stages alone."""
+    from service.core.tracker import TrackerOptions
+
+    assert Tracker(model, TrackerOptions(extra_iterations=0))._stages == model.stages
+    stages = Tracker(model, TrackerOptions(extra_iterations=2))._stages
+    assert len(stages) == len(model.stages) + 2 and stages[-1] is stages[-2] is model.stages[-1]
+    assert Tracker(model, TrackerOptions(extra_iterations=2))._stages is stages
+    with pytest.raises(ValueError, match="extra_iterations"):
+        TrackerOptions(extra_iterations=-1)
+    head = model.heads["ibug68"]
+    errs: dict[int, list] = {0: [], 2: []}
+    for a, img, box in lfpw_test_faces:
+        for k, out in errs.items():
+            opt = TrackerOptions(extra_iterations=k)
+            tr = Tracker(model, opt, finder=lambda im, ts, b=box: [b])
+            c = tr._best_detection(img, 0)
+            out.append(np.linalg.norm(head.points(model.geom, c.theta) - a.points, axis=1).mean()
+                       / a.iod)
+    assert len(errs[0]) >= 30
+    assert np.mean(errs[2]) < np.mean(errs[0]), {k: np.mean(v) for k, v in errs.items()}
+
+
 def test_paper_search_reduces_a_known_pose_perturbation(model, rendered, geom):
     aam = model.paper["rgb"]
     th_true = rendered.theta.copy()

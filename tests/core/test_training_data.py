@@ -176,3 +176,34 @@ def test_refiner_banks_per_yaw_range_blend_continuously():
     np.testing.assert_array_equal(ref.frame_delta(x), ref.frame_delta(x, None))  # no yaw
     with pytest.raises(ValueError):  # a range without samples
         train_refiner(desc, target, np.arange(n) % 5 == 0, yaw=yaw, yaw_edges=(0.0, 5.0))
+
+
+def test_open_mouth_gap_and_the_crops_it_adds(data_dir, model):
+    """How far the inner lips part: near 0 on most faces, a third of the IOD and more on the
+    rare wide-open ones; other markups (IMM's 58 points) never count. The build records how
+    many faces were over ``open_mouth_gap`` and cuts each ``open_mouth_copies`` times."""
+    from service.core.model import BuildOptions, open_mouth_gap
+
+    anns = list(iter_dataset(data_dir))
+    gaps = {id(a): open_mouth_gap(a) for a in anns}
+    assert all(gaps[id(a)] == 0.0 for a in anns if a.markup.name != "ibug68")
+    ibug = np.array([gaps[id(a)] for a in anns if a.markup.name == "ibug68"])
+    assert np.median(ibug) < 0.1 and (ibug > 0.3).sum() >= 10  # mostly closed; some wide open
+    opts = BuildOptions()
+    n_open = model.info["n_open_mouth"]
+    assert 0 < n_open <= int((ibug > opts.open_mouth_gap).sum())
+    # each face is cut once and mirrored; the open ones copies - 1 more times
+    assert model.info["n_crops"] == 2 * (model.info["n_used"]
+                                         + n_open * (opts.open_mouth_copies - 1))
+
+
+def test_fits_are_clipped_to_the_training_range_not_its_percentiles(model):
+    """The tracker clips a fit's action units to their whole range over the training fits
+    (``au_min``, ``au_max``, kept in the model file), which holds a wide-open jaw that the
+    1st-99th percentile range (``au_lo``, ``au_hi``) cuts at about half its opening."""
+    from service.core.candide import ActionUnit
+
+    assert model.au_min is not None and model.au_max is not None
+    assert np.all(model.au_min <= model.au_lo) and np.all(model.au_max >= model.au_hi)
+    jaw = int(ActionUnit.JAW_DROP)
+    assert model.au_max[jaw] > 1.3 * model.au_hi[jaw]
