@@ -24,6 +24,8 @@ drain: a client that stopped reading keeps its descriptor and megabytes of kerne
     - when the app closes a session while its client is not reading (close 4009: the write
       buffer is over its high-water mark), or ends it without its close frame getting out,
       the transport is aborted at once (the kernel drops the queued data and sends a reset);
+      when the 4009 close frame could still be written (the buffer had just drained under
+      the mark), the client has ``NOT_READING_CLOSE_S`` to answer it, then the same reset;
     - when the close frame was sent, the connection is closed when the client answers it or
       after ``close_timeout`` (uvicorn's 10 s); if unsent data remains then, it is aborted.
     - a keepalive ping left unanswered for ``ws_ping_timeout`` (20 s) aborts as well.
@@ -39,6 +41,7 @@ import contextlib
 import functools
 import logging
 import socket
+import struct
 from typing import Any
 
 from uvicorn.protocols.http.httptools_impl import STATUS_LINE, HttpToolsProtocol
@@ -55,6 +58,22 @@ log = logging.getLogger("facetrack.edges")
 LINGER_S = 2.0
 #: The service's close code for a client that does not read its replies.
 NOT_READING = 4009
+#: A client closed with 4009 whose close frame could be written gets this long to answer it
+#: (not the handshake's ``close_timeout``): it has already shown it does not read.
+NOT_READING_CLOSE_S = 0.5
+
+
+def reset(transport: asyncio.BaseTransport) -> None:
+    """Make closing ``transport`` send a reset and drop its unsent data (SO_LINGER 0).
+
+    A plain close leaves a socket with unsent data to the kernel, which goes on offering it
+    to a client that does not read (FIN_WAIT1, zero-window probes, for minutes); only unread
+    received data would make it reset. Aborting a connection means dropping it now.
+    """
+    sock = transport.get_extra_info("socket")
+    if sock is not None:
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
 
 
 @functools.cache
@@ -124,6 +143,7 @@ class HttpProtocol(HttpToolsProtocol):
 
     def _linger_over(self) -> None:
         if not self._lost:
+            reset(self.transport)
             self.transport.abort()
 
     # -- uvicorn hooks ----------------------------------------------------------------------
@@ -280,6 +300,7 @@ class WebSocketProtocol(WebSocketsSansIOProtocol):
     def _abort(self, why: str) -> None:
         if not self._lost:
             log.info("aborting WebSocket connection %s: %s", self.client, why)
+            reset(self.transport)
             self.transport.abort()
 
     def _close_or_abort(self) -> None:
@@ -298,13 +319,20 @@ class WebSocketProtocol(WebSocketsSansIOProtocol):
         A close 4009 (the client is not reading) while the transport's buffer is over its
         high-water mark aborts at once: the close frame could never be written.
         """
-        if (message.get("type") == "websocket.close" and message.get("code") == NOT_READING
-                and self.handshake_complete and not self.writable.is_set()
+        closing = message.get("type") == "websocket.close"
+        if (closing and message.get("code") == NOT_READING and self.handshake_complete
                 and not self._lost):  # fmt: skip
-            self._abort("close requested while the client is not reading")
+            if not self.writable.is_set():
+                self._abort("close requested while the client is not reading")
+                return
+            # armed before the send: the app stops waiting for it after a moment (its close
+            # frame may wait for a drain that never comes), and the reset must follow anyway
+            self.loop.call_later(NOT_READING_CLOSE_S, self._abort,
+                                 "client not reading: close frame unanswered")
+            await super().send(message)
             return
         await super().send(message)
-        if message.get("type") == "websocket.close" and self.close_timer is not None:
+        if closing and self.close_timer is not None:
             self.close_timer.cancel()
             self.close_timer = self.loop.call_later(self.close_timeout, self._close_or_abort)
 
