@@ -433,6 +433,12 @@ def save_run(out: Path, res: dict, tables) -> int:
     return 0
 
 
+def extra_iterations(flags: set[str]) -> int:
+    """The ``iterK`` flag's K (``TrackerOptions.extra_iterations``), else the default's."""
+    iters = [int(f[4:]) for f in flags if f.startswith("iter") and f[4:].isdigit()]
+    return iters[0] if iters else TrackerOptions().extra_iterations
+
+
 def parse_models(specs: list[str]) -> dict:
     """``name=path.npz[:flag,...]`` -> ``{name: (model, TrackerOptions)}``.
 
@@ -447,10 +453,8 @@ def parse_models(specs: list[str]) -> dict:
         name, path = spec.split("=", 1)
         path, _, flag = path.partition(":")
         flags = set(flag.split(",")) if flag else set()
-        iters = [int(f[4:]) for f in flags if f.startswith("iter") and f[4:].isdigit()]
         models[name] = (load_model(Path(path), accept_older=True),
-                        TrackerOptions(extra_iterations=iters[0] if iters else
-                                       TrackerOptions().extra_iterations,
+                        TrackerOptions(extra_iterations=extra_iterations(flags),
                                        refine_landmarks="norefine" not in flags,
                                        fine_landmarks="nofine" not in flags,
                                        rigid_pitch="cascade" not in flags,

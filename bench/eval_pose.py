@@ -315,7 +315,7 @@ def tables(res: dict) -> str:
 
 
 def main(argv=None) -> int:
-    from eval_heldout import bench_parser, parse_or_print, save_run
+    from eval_heldout import bench_parser, extra_iterations, parse_or_print, save_run
 
     ap = bench_parser("pose.json")  # --models flags here: cascade, decouple, joint[51], iterK
     ap.description = __doc__.splitlines()[0]
@@ -340,11 +340,9 @@ def main(argv=None) -> int:
         # stage K more times (TrackerOptions.extra_iterations)
         if flags & {"joint", "joint51"}:
             JOINT[name] = np.arange(17, 68) if "joint51" in flags else np.arange(68)
-        iters = [int(f[4:]) for f in flags if f.startswith("iter") and f[4:].isdigit()]
         models[name] = (m, TrackerOptions(rigid_pitch="cascade" not in flags,
                                           decouple_pitch="decouple" in flags,
-                                          extra_iterations=iters[0] if iters else
-                                          TrackerOptions().extra_iterations))
+                                          extra_iterations=extra_iterations(flags)))
     res: dict = {"command": " ".join(sys.argv)}
     sections = set(args.sections.split(","))
     if "synth" in sections:

@@ -416,7 +416,6 @@ def run_cascade_reference(
 
 @dataclass(frozen=True)
 class _Stacked:
-    ids: tuple[int, ...]
     offsets: NDArray[np.float32]  # (n_stages, P)
     weights_q: NDArray[np.int16]  # (n_stages, P, D): each stage's weights_t / weights_scale
     weights_scale: NDArray[np.float32]  # (n_stages, P): each row's largest |weight| / 32767
@@ -448,8 +447,8 @@ def _stacked(stages: Sequence[SdmStage]) -> _Stacked:
     got = kept.get(ids)
     if got is None:
         q, scale = quantise_rows(np.stack([s.weights_t for s in stages]).astype(np.float32))
-        got = _Stacked(ids, np.ascontiguousarray(np.stack([s.offset for s in stages]),
-                                                 dtype=np.float32),
+        got = _Stacked(np.ascontiguousarray(np.stack([s.offset for s in stages]),
+                                            dtype=np.float32),
                        np.ascontiguousarray(q), np.ascontiguousarray(scale))
         for a in (got.offsets, got.weights_q, got.weights_scale):
             a.setflags(write=False)

@@ -524,7 +524,8 @@ class Tracker:
             res = search(aam, image, m.geom, th0, au_lo=m.au_lo, au_hi=m.au_hi)
             return res.theta, res.error, res.n_iters, None
         fixed = self._su is not None
-        th, phi, frame = run_cascade(image, m.lgeom, m.spec, self._stages, theta0,
+        stages = self._stages
+        th, phi, frame = run_cascade(image, m.lgeom, m.spec, stages, theta0,
                                      fixed_su=fixed, return_frame=True, image_scale=scale)
         th[AU] = np.clip(th[AU], m.au_lo if m.au_min is None else m.au_min,
                          m.au_hi if m.au_max is None else m.au_max)
@@ -532,14 +533,14 @@ class Tracker:
         th[SU] = np.clip(th[SU], m.su_mean - lim, m.su_mean + lim)
         head = m.heads.get("ibug68")
         if m.refiner is None or head is None:
-            return th, m.quality.predict(phi), len(self._stages), None
+            return th, m.quality.predict(phi), len(stages), None
         verts, pts, lms0, lms, lengths = refine_tail(m.refiner, frame[0], m.spec, frame[1], th,
                                                      m.geom, head)
         self._readout = (th, verts, pts, lms0)  # _result reuses it for the same parameters
         err = m.quality.predict(phi, lengths)
         if not self.options.refine_landmarks:
-            return th, err, len(self._stages), None
-        return th, err, len(self._stages), self._fine(image, scale, th, lms) if fine else lms
+            return th, err, len(stages), None
+        return th, err, len(stages), self._fine(image, scale, th, lms) if fine else lms
 
     def _fine(self, image: NDArray[np.uint8], scale: int, th: NDArray[np.float64],
               lms: NDArray[np.float64]) -> NDArray[np.float64]:
