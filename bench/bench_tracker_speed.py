@@ -162,7 +162,8 @@ def profile(model, frames, jpgs, n_rounds: int = 3) -> dict[str, float]:
         st = sdm._stacked(stages)
         out["compiled cascade on given maps (all stages)"] = timed(lambda k, th: sdm._cascade(
             maps[k], frames_grey[k][1], th, lg._flat_mean, lg._flat_basis, st.weights_q,
-            st.weights_scale, st.offsets, spec.cell_offsets_first, spec.cell, spec.grid,
+            st.weights_scale, st.offsets, st.dilations, spec.cell_offsets_first, spec.cell,
+            spec.grid,
             np.float32(spec.clip),
             *((SU.start, SU.stop) if fixed else (0, 0))))
     phi = sdm.run_cascade(greys[starts[0][0]], lg, spec, stages, starts[0][1])[1]

@@ -575,9 +575,12 @@ def _pool_orientations(
 
 
 def sample_descriptors(
-    maps: NDArray[np.float32], spec: FrameSpec, points: NDArray[np.float64]
+    maps: NDArray[np.float32], spec: FrameSpec, points: NDArray[np.float64], dilation: int = 1
 ) -> NDArray[np.float32]:
     """Descriptors of the landmarks ``points`` (frame pixels), one row per landmark.
+
+    ``dilation``: the cells ``dilation`` times ``spec.cell`` apart (each still pooling
+    ``spec.cell`` pixels): a descriptor that reaches further for as many numbers.
 
     Parameters
     ----------
@@ -593,8 +596,8 @@ def sample_descriptors(
     """
     m = maps if maps.dtype == np.float32 else maps.astype(np.float32)
     pts = np.ascontiguousarray(points, dtype=np.float64)
-    return _sample(np.ascontiguousarray(m), pts, spec.cell_offsets_first, spec.cell, spec.grid,
-                   np.float32(spec.clip))
+    return _sample(np.ascontiguousarray(m), pts, spec.cell_offsets_first * dilation, spec.cell,
+                   spec.grid, np.float32(spec.clip), int(dilation))
 
 
 @njit(**_EXACT)
@@ -605,10 +608,12 @@ def _sample(
     cell: int,
     grid: int,
     clip: np.float32,
+    dilation: int,
 ) -> NDArray[np.float32]:
     out = np.empty((points.shape[0], grid * grid * maps.shape[2]), np.float32)
     for p in range(points.shape[0]):
-        interpolate_point(maps, points[p, 0], points[p, 1], first_offset, cell, grid, out[p])
+        interpolate_point(maps, points[p, 0], points[p, 1], first_offset, cell, grid, out[p],
+                          dilation)
     normalise_rows(out, clip)
     return out
 
@@ -622,8 +627,11 @@ def interpolate_point(
     cell: int,
     grid: int,
     out: NDArray[np.float32],
+    dilation: int,
 ) -> None:
     """One landmark's raw descriptor at frame pixel ``(px, py)`` into ``out`` (compiled).
+
+    Its cells are ``dilation * cell`` pixels apart, ``first_offset`` the first one's offset.
 
     With :func:`normalise_rows`, the one implementation of the sampling:
     :func:`sample_descriptors` (training) and the per-frame cascade kernel
@@ -631,7 +639,7 @@ def interpolate_point(
     """
     g = maps.shape[0]
     nb = maps.shape[2]
-    step = cell // 2
+    step = (cell // 2) * dilation
     span = (grid - 1) * step
     hi = g - 1.001 - span
     one = np.float32(1.0)
@@ -725,7 +733,7 @@ def warm_up(spec: FrameSpec | None = None) -> None:
     sdm._cascade(maps, np.eye(2, 3), th, ro(np.zeros(3 * k)), ro(np.zeros((3 * k, n_par - 6))),
                  ro(np.zeros((1, n_par, k * spec.desc_len), np.int16)),
                  ro(np.zeros((1, n_par), np.float32)), ro(np.zeros((1, n_par), np.float32)),
-                 spec.cell_offsets_first, spec.cell,
+                 ro(np.ones(1, np.int64)), spec.cell_offsets_first, spec.cell,
                  spec.grid, np.float32(spec.clip), 0, 0)
     face.read_out(th, ro(np.zeros(3 * k)), ro(np.zeros((3 * k, n_par - 6))),
                   ro(np.zeros(1, np.int64)), ro(np.zeros((1, 3))))

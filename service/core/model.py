@@ -742,6 +742,7 @@ def save_model(model: ActiveModel, path: Path) -> None:
         "spec": model.spec.__dict__,
         "n_stages": len(model.stages),
         "alphas": [st.alpha for st in model.stages],
+        "dilations": [st.dilation for st in model.stages],
         "q_bias": model.quality.bias,
         "q_log": model.quality.log_target,
         "q_extra": model.quality.n_extra,
@@ -827,7 +828,8 @@ def load_model(path: Path, *, with_skin: bool = True, accept_older: bool = False
         a = {k: _ro(z[k]) for k in z.files if k != "header"}
     geom = FaceGeometry(a["geom_mean"], a["geom_shape"], a["geom_au"], a["geom_faces"])
     stages = tuple(
-        SdmStage(a[f"stage{k}_mu"], a[f"stage{k}_w"], a[f"stage{k}_b"], header["alphas"][k])
+        SdmStage(a[f"stage{k}_mu"], a[f"stage{k}_w"], a[f"stage{k}_b"], header["alphas"][k],
+                 int(header.get("dilations", [1] * header["n_stages"])[k]))
         for k in range(header["n_stages"])
     )
     paper = None

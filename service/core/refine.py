@@ -126,7 +126,7 @@ def _refine_kernel(maps, affine, points, first_offset, cell, grid, clip, weights
         x, y = points[p, 0], points[p, 1]
         pf[p, 0] = a * x + b * y + affine[0, 2]
         pf[p, 1] = c * x + d * y + affine[1, 2]
-    desc = _sample(maps, pf, first_offset, cell, grid, clip)
+    desc = _sample(maps, pf, first_offset, cell, grid, clip, 1)
     df = _products(desc, weights, offset)
     if t > 0.0:
         df_b = _products(desc, weights_b, offset_b)

@@ -56,21 +56,34 @@ class SdmOptions:
     ridge_alphas: tuple[float, ...] = (0.3, 1.0, 3.0, 10.0, 30.0)
     track_fraction: float = 0.5  # share of small, frame-to-frame perturbations
     calibrated_fraction: float = 0.5  # share of starts with the person's true shape units
+    #: per stage, how far apart its descriptor's cells are, in cells (``dilation`` of
+    #: :func:`features.sample_descriptors`); stages past the tuple's end use 1
+    stage_dilations: tuple[int, ...] = ()
     reframe: bool = False  # recompute the frame at every stage (slower, see BENCHMARKS)
 
     def __post_init__(self) -> None:
         if self.n_stages < 1 or self.n_perturb < 1:
             raise ValueError("SdmOptions: n_stages and n_perturb must be >= 1")
+        if any(int(d) != d or d < 1 for d in self.stage_dilations):
+            raise ValueError("SdmOptions: stage_dilations must be whole numbers >= 1")
+
+    def dilation(self, stage: int) -> int:
+        """The descriptor dilation of stage ``stage`` (0-based)."""
+        return int(self.stage_dilations[stage]) if stage < len(self.stage_dilations) else 1
 
 
 @dataclass(frozen=True)
 class SdmStage:
-    """One linear stage: ``delta = (phi - mu) @ weights + bias``."""
+    """One linear stage: ``delta = (phi - mu) @ weights + bias``.
+
+    ``phi``: the descriptors at the landmarks, their cells ``dilation`` cells apart.
+    """
 
     mu: NDArray[np.float32]  # (D,)
     weights: NDArray[np.float32]  # (D, 27)
     bias: NDArray[np.float32]  # (27,)
     alpha: float
+    dilation: int = 1
 
     @cached_property
     def weights_t(self) -> NDArray[np.float32]:
@@ -155,6 +168,7 @@ def extract(
     spec: FrameSpec,
     theta: NDArray[np.float64],
     frame: tuple[NDArray[np.float32], NDArray[np.float64]] | None = None,
+    dilation: int = 1,
 ) -> tuple[NDArray[np.float32], tuple[NDArray[np.float32], NDArray[np.float64]]]:
     """Feature vector of ``theta`` on ``grey`` and the (maps, affine) frame it used.
 
@@ -168,6 +182,8 @@ def extract(
     theta : ndarray of shape (27,), float64
     frame : (maps, affine), optional
         Orientation maps of an earlier frame to reuse.
+    dilation : int
+        The descriptors' cell spacing in cells (a stage's ``SdmStage.dilation``).
 
     Returns
     -------
@@ -180,7 +196,7 @@ def extract(
     maps, aff = frame
     p = lgeom.project(theta)
     pf = p @ aff[:, :2].T + aff[:, 2]
-    return sample_descriptors(maps, spec, pf).ravel(), frame
+    return sample_descriptors(maps, spec, pf, dilation).ravel(), frame
 
 
 class RidgeSolver:
@@ -279,9 +295,10 @@ def train_cascade(
     d_len = len(landmarks) * spec.desc_len
     for k in range(options.n_stages):
         x = np.empty((len(samples), d_len), np.float32)
+        dil = options.dilation(k)
         for j, s in enumerate(samples):
             frame = None if options.reframe else s.frame
-            x[j], fr = extract(greys[s.img], lgeom, spec, s.theta, frame)
+            x[j], fr = extract(greys[s.img], lgeom, spec, s.theta, frame, dil)
             if not options.reframe and s.frame is None:
                 # kept for the later stages as float16: a quarter of the memory (the
                 # descriptors are normalised, so 1e-3 relative precision is plenty)
@@ -296,7 +313,7 @@ def train_cascade(
         solver = RidgeSolver(x[tr], y[tr])
         for alpha in options.ridge_alphas:
             mu, w, b = solver.solve(alpha)
-            st = SdmStage(mu, w, b, alpha)
+            st = SdmStage(mu, w, b, alpha, dil)
             pred = apply_norm_delta(cur[is_val], cascade_step(st, x[is_val]))
             e = _point_error(geom, pred, gt[is_val], eval_vertices)
             if best is None or e < best[0]:
@@ -304,7 +321,7 @@ def train_cascade(
         assert best is not None
         # refit on everything with the chosen alpha
         mu, w, b = fit_ridge(x, y, best[1])
-        st = SdmStage(mu, w, b, best[1])
+        st = SdmStage(mu, w, b, best[1], dil)
         for arr in (st.mu, st.weights, st.bias):
             arr.setflags(write=False)
         stages.append(st)
@@ -380,8 +397,8 @@ def run_cascade(
     st = _stacked(stages)
     th, phi = _cascade(maps, aff, np.ascontiguousarray(theta0, dtype=np.float64),
                        lgeom._flat_mean, lgeom._flat_basis,  # type: ignore[attr-defined]
-                       st.weights_q, st.weights_scale, st.offsets, spec.cell_offsets_first,
-                       spec.cell, spec.grid,
+                       st.weights_q, st.weights_scale, st.offsets, st.dilations,
+                       spec.cell_offsets_first, spec.cell, spec.grid,
                        np.float32(spec.clip), *((SU.start, SU.stop) if fixed_su else (0, 0)))
     if return_frame:
         return th, phi, (maps, aff)
@@ -404,7 +421,7 @@ def run_cascade_reference(
     frame = None
     phi = np.zeros(0, np.float32)
     for st in stages:
-        phi, frame = extract(grey, lgeom, spec, th, None if reframe else frame)
+        phi, frame = extract(grey, lgeom, spec, th, None if reframe else frame, st.dilation)
         n = cascade_step(st, phi)
         if fixed_su:
             n[SU] = 0.0
@@ -419,6 +436,7 @@ class _Stacked:
     offsets: NDArray[np.float32]  # (n_stages, P)
     weights_q: NDArray[np.int16]  # (n_stages, P, D): each stage's weights_t / weights_scale
     weights_scale: NDArray[np.float32]  # (n_stages, P): each row's largest |weight| / 32767
+    dilations: NDArray[np.int64]  # (n_stages,): each stage's descriptor dilation
 
 
 def quantise_rows(w: NDArray[np.float32]) -> tuple[NDArray[np.int16], NDArray[np.float32]]:
@@ -449,8 +467,9 @@ def _stacked(stages: Sequence[SdmStage]) -> _Stacked:
         q, scale = quantise_rows(np.stack([s.weights_t for s in stages]).astype(np.float32))
         got = _Stacked(np.ascontiguousarray(np.stack([s.offset for s in stages]),
                                             dtype=np.float32),
-                       np.ascontiguousarray(q), np.ascontiguousarray(scale))
-        for a in (got.offsets, got.weights_q, got.weights_scale):
+                       np.ascontiguousarray(q), np.ascontiguousarray(scale),
+                       np.array([s.dilation for s in stages], np.int64))
+        for a in (got.offsets, got.weights_q, got.weights_scale, got.dilations):
             a.setflags(write=False)
         kept[ids] = got
     return got
@@ -458,8 +477,12 @@ def _stacked(stages: Sequence[SdmStage]) -> _Stacked:
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _cascade(maps, aff, theta0, flat_mean, flat_basis, weights_q, weights_scale, offsets,
-             first_offset, cell, grid, clip, frozen_lo, frozen_hi):
-    """All stages from ``theta0`` on given maps; parameters ``frozen_lo:frozen_hi`` stay."""
+             dilations, first_offset, cell, grid, clip, frozen_lo, frozen_hi):
+    """All stages from ``theta0`` on given maps; parameters ``frozen_lo:frozen_hi`` stay.
+
+    ``first_offset``: the first cell's offset at dilation 1 (stage ``k``'s is times
+    ``dilations[k]``).
+    """
     n_stages, n_par, d = weights_q.shape
     n_pts = flat_mean.shape[0] // 3
     desc_len = d // n_pts
@@ -471,13 +494,15 @@ def _cascade(maps, aff, theta0, flat_mean, flat_basis, weights_q, weights_scale,
         tx, ty = th[3], th[4]
         a00, a10, a20, a01, a11, a21 = projection_rows(th[0], th[1], th[2], th[5])
         v = flat_mean + np.dot(flat_basis, th[N_POSE:])  # the K vertices, as lgeom.project
+        dil = dilations[k]
+        fo = first_offset * dil
         for p in range(n_pts):
             v0, v1, v2 = v[3 * p], v[3 * p + 1], v[3 * p + 2]
             ix = v0 * a00 + v1 * a10 + v2 * a20 + tx
             iy = v0 * a01 + v1 * a11 + v2 * a21 + ty
             fx = ix * aff[0, 0] + iy * aff[0, 1] + aff[0, 2]
             fy = ix * aff[1, 0] + iy * aff[1, 1] + aff[1, 2]
-            interpolate_point(maps, fx, fy, first_offset, cell, grid, desc[p])
+            interpolate_point(maps, fx, fy, fo, cell, grid, desc[p], dil)
         normalise_rows(desc, clip)
         # the update, as cascade_step: weights_t @ phi + offset, from the int16 weights
         n = np.empty(n_par)

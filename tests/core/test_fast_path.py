@@ -128,6 +128,50 @@ def test_compiled_cascade_equals_the_stage_by_stage_reference(model, clip_frames
     assert worst > 0.0  # the compiled path really runs the quantised weights
 
 
+def _dilated(stages, first):
+    """``stages`` with the first ones' descriptors dilated by ``first``, the rest by 1."""
+    from dataclasses import replace
+
+    dil = tuple(first) + (1,) * (len(stages) - len(first))
+    return tuple(replace(st, dilation=d) for st, d in zip(stages, dil, strict=True))
+
+
+def test_compiled_cascade_with_dilated_stages_equals_the_reference(model, clip_frames):
+    """Stages whose descriptors are dilated (``SdmStage.dilation``) run the same compiled."""
+    stages = _dilated(model.stages, (3, 2))
+    tr = Tracker(model)
+    checked = 0
+    for k, img in enumerate(clip_frames[:12]):
+        prev = None if tr._theta is None else tr._theta.copy()
+        tr.track(img, k * 40)
+        if prev is None:
+            continue
+        grey = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        th0 = prev.copy()
+        th0[SU] = model.su_mean
+        th0[AU] = 0.0
+        a, phi_a = run_cascade(grey, model.lgeom, model.spec, stages, th0)
+        b, phi_b = run_cascade_reference(grey, model.lgeom, model.spec, stages, th0)
+        plain, _ = run_cascade(grey, model.lgeom, model.spec, model.stages, th0)
+        np.testing.assert_allclose(a, b, rtol=0, atol=THETA_TOL)
+        np.testing.assert_allclose(phi_a, phi_b, rtol=0, atol=PHI_TOL)
+        assert np.abs(a - plain).max() > THETA_TOL  # the dilation is really read
+        checked += 1
+    assert checked >= 8
+
+
+def test_the_stages_dilations_are_stored_and_loaded(model, tmp_path):
+    from dataclasses import replace
+
+    from service.core.model import load_model, save_model
+
+    stages = _dilated(model.stages, (2, 2))
+    path = tmp_path / "m.npz"
+    save_model(replace(model, stages=stages, paper=None), path)
+    back = load_model(path, with_skin=False)
+    assert [st.dilation for st in back.stages] == [st.dilation for st in stages]
+
+
 def test_quantised_rows_round_trip():
     from service.core.sdm import quantise_rows
 

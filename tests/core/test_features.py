@@ -1,5 +1,6 @@
 import cv2
 import numpy as np
+import pytest
 
 from service.core.features import FrameSpec, face_frame, orientation_maps, sample_descriptors
 
@@ -24,13 +25,14 @@ def _reference_maps(frame, spec):
     return binned
 
 
-def _reference_descriptor(binned, spec, point):
-    """Bilinear interpolation of cell-box sums at each cell centre (slow oracle)."""
+def _reference_descriptor(binned, spec, point, dilation=1):
+    """Bilinear interpolation of cell-box sums at each cell centre (slow oracle); the cell
+    centres ``dilation`` cells apart, each box ``spec.cell`` pixels wide."""
     c = spec.cell
     out = []
     for oy, ox in [(oy, ox) for oy in range(spec.grid) for ox in range(spec.grid)]:
-        cx = point[0] + (ox - (spec.grid - 1) / 2) * c
-        cy = point[1] + (oy - (spec.grid - 1) / 2) * c
+        cx = point[0] + (ox - (spec.grid - 1) / 2) * c * dilation
+        cy = point[1] + (oy - (spec.grid - 1) / 2) * c * dilation
 
         def box(x0, y0):  # sum over the c x c box with top-left pixel (x0, y0)
             return binned[y0 : y0 + c, x0 : x0 + c].sum((0, 1))
@@ -49,16 +51,39 @@ def _reference_descriptor(binned, spec, point):
     return d / (np.linalg.norm(d) + 1e-6)
 
 
-def test_descriptors_match_slow_reference():
+@pytest.mark.parametrize("dilation", [1, 2, 3])
+def test_descriptors_match_slow_reference(dilation):
     rng = np.random.default_rng(0)
     frame = cv2.GaussianBlur(rng.uniform(0, 255, (SPEC.size, SPEC.size)), (0, 0), 1.5)
     frame = frame.astype(np.float32)
     maps = orientation_maps(frame, SPEC)
     binned = _reference_maps(frame, SPEC)
-    pts = rng.uniform(20, SPEC.size - 20, (6, 2))
-    fast = sample_descriptors(maps, SPEC, pts)
+    margin = 2 + SPEC.cell * (1 + (SPEC.grid - 1) / 2 * dilation)  # every cell inside
+    pts = rng.uniform(margin, SPEC.size - margin, (6, 2))
+    fast = sample_descriptors(maps, SPEC, pts, dilation)
     for k, p in enumerate(pts):
-        np.testing.assert_allclose(fast[k], _reference_descriptor(binned, SPEC, p), atol=2e-4)
+        np.testing.assert_allclose(fast[k], _reference_descriptor(binned, SPEC, p, dilation),
+                                   atol=2e-4)
+
+
+def test_a_dilated_descriptor_reads_further_for_as_many_numbers():
+    """Before normalisation, the cells of a dilation-2 descriptor at ``p`` nearest its
+    top-left corner are every other cell of a plain one at ``p`` - (grid-1)/2 cells."""
+    from service.core.features import interpolate_point
+
+    rng = np.random.default_rng(4)
+    frame = cv2.GaussianBlur(rng.uniform(0, 255, (SPEC.size, SPEC.size)), (0, 0), 1.5)
+    maps = orientation_maps(frame.astype(np.float32), SPEC)
+    g, nb, c = SPEC.grid, SPEC.n_bins, SPEC.cell
+    px, py = 48.3, 47.6
+    wide = np.empty(g * g * nb, np.float32)
+    interpolate_point(maps, px, py, SPEC.cell_offsets_first * 2, c, g, wide, 2)
+    shift = (g - 1) / 2 * c
+    plain = np.empty(g * g * nb, np.float32)
+    interpolate_point(maps, px - shift, py - shift, SPEC.cell_offsets_first, c, g, plain, 1)
+    wide, plain = wide.reshape(g, g, nb), plain.reshape(g, g, nb)
+    np.testing.assert_allclose(wide[:2, :2], plain[::2, ::2], rtol=1e-5, atol=1e-5)
+    assert sample_descriptors(maps, SPEC, np.array([[px, py]]), 2).shape == (1, g * g * nb)
 
 
 def test_face_frame_matches_direct_warp_without_pyramid():
