@@ -100,20 +100,26 @@ def test_descriptors_are_finite_and_normalised_at_the_border():
     assert np.all(np.isfinite(d)) and np.all(d == 0)
 
 
-def test_compiled_cascade_equals_the_stage_by_stage_reference(model, clip_frames):
+def _track_starts(model, frames):
+    """(grey frame, cascade start) of each tracked frame: the previous frame's pose with the
+    population's shape and no expression, as a tracker starts before calibration."""
     tr = Tracker(model)
-    checked = 0
-    worst = 0.0
-    for k, img in enumerate(clip_frames[:25]):
+    for k, img in enumerate(frames):
         prev = None if tr._theta is None else tr._theta.copy()
         tr.track(img, k * 40)
         if prev is None:
             continue
-        grey = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        prev[SU] = model.su_mean
+        prev[AU] = 0.0
+        yield cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), prev
+
+
+def test_compiled_cascade_equals_the_stage_by_stage_reference(model, clip_frames):
+    checked = 0
+    worst = 0.0
+    for grey, start in _track_starts(model, clip_frames[:25]):
         for fixed in (False, True):
-            th0 = prev.copy()
-            th0[SU] = model.su_mean
-            th0[AU] = 0.0
+            th0 = start.copy()
             a, phi_a = run_cascade(grey, model.lgeom, model.spec, model.stages, th0,
                                    fixed_su=fixed)
             b, phi_b = run_cascade_reference(grey, model.lgeom, model.spec, model.stages, th0,
@@ -139,17 +145,8 @@ def _dilated(stages, first):
 def test_compiled_cascade_with_dilated_stages_equals_the_reference(model, clip_frames):
     """Stages whose descriptors are dilated (``SdmStage.dilation``) run the same compiled."""
     stages = _dilated(model.stages, (3, 2))
-    tr = Tracker(model)
     checked = 0
-    for k, img in enumerate(clip_frames[:12]):
-        prev = None if tr._theta is None else tr._theta.copy()
-        tr.track(img, k * 40)
-        if prev is None:
-            continue
-        grey = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-        th0 = prev.copy()
-        th0[SU] = model.su_mean
-        th0[AU] = 0.0
+    for grey, th0 in _track_starts(model, clip_frames[:12]):
         a, phi_a = run_cascade(grey, model.lgeom, model.spec, stages, th0)
         b, phi_b = run_cascade_reference(grey, model.lgeom, model.spec, stages, th0)
         plain, _ = run_cascade(grey, model.lgeom, model.spec, model.stages, th0)
