@@ -6,6 +6,8 @@ give what the reference code gives: bit for bit where the arithmetic is the same
 a few double-precision products differs (the cascade's projection).
 """
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -136,8 +138,6 @@ def test_compiled_cascade_equals_the_stage_by_stage_reference(model, clip_frames
 
 def _dilated(stages, first):
     """``stages`` with the first ones' descriptors dilated by ``first``, the rest by 1."""
-    from dataclasses import replace
-
     dil = tuple(first) + (1,) * (len(stages) - len(first))
     return tuple(replace(st, dilation=d) for st, d in zip(stages, dil, strict=True))
 
@@ -158,8 +158,6 @@ def test_compiled_cascade_with_dilated_stages_equals_the_reference(model, clip_f
 
 
 def test_the_stages_dilations_are_stored_and_loaded(model, tmp_path):
-    from dataclasses import replace
-
     from service.core.model import load_model, save_model
 
     stages = _dilated(model.stages, (2, 2))
