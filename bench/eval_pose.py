@@ -317,7 +317,7 @@ def tables(res: dict) -> str:
 def main(argv=None) -> int:
     from eval_heldout import bench_parser, extra_iterations, parse_or_print, save_run
 
-    ap = bench_parser("pose.json")  # --models flags here: cascade, decouple, joint[51], iterK
+    ap = bench_parser("pose.json")  # --models flags: see below
     ap.description = __doc__.splitlines()[0]
     ap.add_argument("--sections", default="synth,clips")
     ap.add_argument("--n-synth", type=int, default=8)
@@ -337,11 +337,17 @@ def main(argv=None) -> int:
         # rigid / cascade: the same model reporting the rigid points' pitch (the default,
         # TrackerOptions.rigid_pitch) / the cascade's own; decouple: less its learnt
         # pitch/expression coupling (TrackerOptions.decouple_pitch); iterK: the cascade's last
-        # stage K more times (TrackerOptions.extra_iterations)
+        # stage K more times (TrackerOptions.extra_iterations); s8zero: the rigid pitch's zero
+        # from the cascade's (TrackerOptions.rigid_zero="cascade", session 8's); noblink: the
+        # outer eye corners weigh 1 whatever the lids do (TrackerOptions.rigid_blink_fade=None)
         if flags & {"joint", "joint51"}:
             JOINT[name] = np.arange(17, 68) if "joint51" in flags else np.arange(68)
         models[name] = (m, TrackerOptions(rigid_pitch="cascade" not in flags,
                                           decouple_pitch="decouple" in flags,
+                                          rigid_zero="cascade" if "s8zero" in flags
+                                          else "shape",
+                                          rigid_blink_fade=None if "noblink" in flags
+                                          else TrackerOptions().rigid_blink_fade,
                                           extra_iterations=extra_iterations(flags)))
     res: dict = {"command": " ".join(sys.argv)}
     sections = set(args.sections.split(","))

@@ -164,6 +164,13 @@ def read_out(th, flat_mean, flat_basis, anchors, offsets):  # noqa: D417
 #: (The nostrils and subnasale move with the upper lip raiser; the eyes' lids do not move
 #: their corners.)
 RIGID_LANDMARKS = np.array([36, 39, 42, 45, 27, 28, 29, 30], dtype=np.int64)
+#: Rows of ``RIGID_LANDMARKS`` that are outer eye corners: a closing lid moves them in the
+#: refined markup (BENCHMARKS.md, issue 10 session 10), so the rigid fit fades them out.
+RIGID_OUTER_EYE_ROWS = np.array([0, 3], dtype=np.int64)
+#: Shape units a 2-D fit of the rigid points cannot tell from a pitch: the eyes' and the
+#: nose's vertical positions (``candide3.wfm`` shape units 2 and 8). The tracker's rigid pitch
+#: holds them at the population's mean (BENCHMARKS.md, issue 10 session 11).
+PITCH_AMBIGUOUS_SU = np.array([2, 8], dtype=np.int64)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -176,13 +183,15 @@ def _project_pose(p, model_pts, out):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def rigid_pose(model_pts, targets, p0, n_iter=8):  # noqa: D417
+def rigid_pose(model_pts, targets, p0, n_iter=8, weights=None):  # noqa: D417
     """Weak-perspective pose ``(6,)`` projecting ``model_pts`` ``(K, 3)`` onto ``targets``.
 
-    Least squares over the ``(K, 2)`` targets: Gauss-Newton with a small damping, from
+    Least squares over the ``(K, 2)`` targets, each point's two residuals weighted by
+    ``weights[i]`` (``(K,)``, >= 0; None: all 1): Gauss-Newton with a small damping, from
     ``p0``.
     """
     k = model_pts.shape[0]
+    w = np.ones(k) if weights is None else weights
     p = p0.copy()
     r = np.empty(2 * k)
     rh = np.empty(2 * k)
@@ -200,14 +209,35 @@ def rigid_pose(model_pts, targets, p0, n_iter=8):  # noqa: D417
             for i in range(k):
                 jac[2 * i, j] = (rh[2 * i] - targets[i, 0] - r[2 * i]) / h
                 jac[2 * i + 1, j] = (rh[2 * i + 1] - targets[i, 1] - r[2 * i + 1]) / h
-        a = jac.T @ jac
+        wj = jac.copy()
+        for i in range(k):
+            for j in range(6):
+                wj[2 * i, j] *= w[i]
+                wj[2 * i + 1, j] *= w[i]
+        a = wj.T @ jac
         for j in range(6):
             a[j, j] *= 1.0 + 1e-3
-        step = np.linalg.solve(a, jac.T @ r)
+        step = np.linalg.solve(a, wj.T @ r)
         p -= step
         if abs(step[0]) + abs(step[1]) + abs(step[2]) < 1e-7:
             break
     return p
+
+
+def frontal_pitch_of(model_pts, person_pts):
+    """The pitch ``model_pts`` ``(K, 3)`` read for ``person_pts`` ``(K, 3)`` seen frontally.
+
+    ``person_pts`` are projected at pose zero and ``model_pts`` fitted to them
+    (:func:`rigid_pose`): where two faces differ in shape, the same image reads as
+    different pitches, and this is the difference.
+    """
+    k = person_pts.shape[0]
+    front = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+    flat = np.empty(2 * k)
+    _project_pose(front, np.ascontiguousarray(person_pts, dtype=np.float64), flat)
+    p = rigid_pose(np.ascontiguousarray(model_pts, dtype=np.float64), flat.reshape(k, 2),
+                   front, 12)
+    return float(p[0])
 
 
 def rigid_model_points(th, flat_mean, flat_basis, anchors, offsets, au0, rows=RIGID_LANDMARKS):

@@ -19,11 +19,15 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from .candide import ActionUnit
 from .face import (
     AU,
     N_POSE,
+    PITCH_AMBIGUOUS_SU,
     RIGID_LANDMARKS,
+    RIGID_OUTER_EYE_ROWS,
     SU,
+    frontal_pitch_of,
     project_points,
     read_out,
     rigid_model_points,
@@ -40,7 +44,8 @@ Finder = Callable[[NDArray[np.uint8], int], list[Box]]
 
 
 #: Tracked frames over which the reported pitch fades from the cascade's to the rigid one
-#: once the rigid pitch's zero is known (``TrackerOptions.rigid_pitch``): 1 s at 25 fps.
+#: once the rigid pitch's zero is known (``TrackerOptions.rigid_zero="cascade"``): 1 s at 25
+#: fps.
 RIGID_FADE_FRAMES = 25
 
 
@@ -103,16 +108,27 @@ class TrackerOptions:
         Report the head pitch of a rigid fit: the person's neutral face (its shape units,
         its resting action units) posed so that its eye corners and nose bridge and tip
         match the refined landmarks (:func:`face.rigid_pose`), instead of the cascade's own
-        pitch, which trades off against the mouth's action units. Its zero is the cascade's:
-        the median of the cascade's pitch minus the rigid one over the first
-        ``calibration_frames`` well-fitted frames is added (the cascade's pitch is reported
-        until then, and the two are cross-faded over the next ``RIGID_FADE_FRAMES``). The
-        fit itself, its mesh and units are unchanged. On by default since session 8
-        (BENCHMARKS.md, issue 10): on the renders with the head fixed, the pitch error stays
-        the cascade's (1.57 against 1.56 degrees) while the expressions move it less (worst
-        4.3 against 6.2 degrees, |r| with every unit <= 0.18 against 0.24); on the real
-        clips its spread against MediaPipe's 3-D pose is lower on 4 of 5 (under 2 degrees on
-        all five). Without a refinement it is the cascade's pitch.
+        pitch, which trades off against the mouth's action units. The fit itself, its mesh
+        and units are unchanged. On by default since session 8 (BENCHMARKS.md, issue 10).
+        Without a refinement it is the cascade's pitch.
+    rigid_zero : str
+        Where the rigid pitch's zero comes from. ``"shape"`` (the default since session 11):
+        the person's rigid fit plus the pitch that the population's eyes and nose would read
+        for the person's face seen frontally (:func:`face.frontal_pitch_of`, with the two
+        shape units a 2-D fit cannot tell from a pitch, :data:`face.PITCH_AMBIGUOUS_SU`, the
+        eyes' and the nose's vertical positions, at the population's mean), reported from
+        the first tracked frame. The calibration's shape units trade those two off against
+        the pitch; with it, the real clips' people facing the camera read within 2.3 degrees
+        of MediaPipe's 3-D pose instead of 2.5-8.3 below it (BENCHMARKS.md, issue 10 session
+        11). ``"cascade"`` (session 8): the person's rigid fit plus the median of the
+        cascade's pitch minus the rigid one over the first ``calibration_frames`` well-fitted
+        frames (the cascade's pitch is reported until then, and the two are cross-faded over
+        the next ``RIGID_FADE_FRAMES``).
+    rigid_blink_fade : (float, float) or None
+        The outer eye corners' weight in the rigid fit falls from 1 to 0 as the "eyes closed"
+        unit (off the person's resting value) goes from the first value to the second: a
+        closing lid moves those corners in the markup, so a blink nods the head without it.
+        None: every point weighs 1.
     decouple_pitch : bool
         Report the pitch less what the model's expression renders say the fit reads into it
         from the action units' change off the person's neutral face (``model.pitch_au``,
@@ -139,6 +155,8 @@ class TrackerOptions:
     refine_landmarks: bool = True
     fine_landmarks: bool = True
     rigid_pitch: bool = True
+    rigid_zero: str = "shape"
+    rigid_blink_fade: tuple[float, float] | None = (0.2, 0.5)
     decouple_pitch: bool = False
 
     def __post_init__(self) -> None:
@@ -154,6 +172,11 @@ class TrackerOptions:
             raise ValueError(f"max_detect_side must be >= 48, got {self.max_detect_side}")
         if self.extra_iterations < 0:
             raise ValueError(f"extra_iterations must be >= 0, got {self.extra_iterations}")
+        if self.rigid_zero not in ("shape", "cascade"):
+            raise ValueError(f"rigid_zero must be 'shape' or 'cascade', got {self.rigid_zero!r}")
+        f = self.rigid_blink_fade
+        if f is not None and not (len(f) == 2 and float(f[0]) < float(f[1])):
+            raise ValueError(f"rigid_blink_fade must be None or (lo, hi) with lo < hi, got {f!r}")
 
 
 @dataclass(frozen=True)
@@ -649,27 +672,45 @@ class Tracker:
     def _rigid_pitch(self, th: NDArray[np.float64], lms: NDArray[np.float64], head,
                      err: float) -> NDArray[np.float64]:
         """The fit's pose with the pitch of the rigid points' fit (see ``rigid_pitch``)."""
+        opt = self.options
+        own_zero = opt.rigid_zero == "shape"
         key = (th[SU].tobytes(), self._au0.tobytes())  # the neutral face: fixed once calibrated
         if self._rigid_pts is None or self._rigid_pts[0] != key:
             g = self.model.geom
-            self._rigid_pts = (key, rigid_model_points(
-                th, g._flat_mean, g._flat_basis,  # type: ignore[attr-defined]
-                head.anchors, head.offsets, self._au0))
+            fm, fb = g._flat_mean, g._flat_basis  # type: ignore[attr-defined]
+            pts = rigid_model_points(th, fm, fb, head.anchors, head.offsets, self._au0)
+            zero = 0.0
+            if own_zero:  # the pitch the population's eyes and nose read for this face
+                geo = th.copy()
+                geo[N_POSE + PITCH_AMBIGUOUS_SU] = self.model.su_mean[PITCH_AMBIGUOUS_SU]
+                zero = frontal_pitch_of(
+                    rigid_model_points(geo, fm, fb, head.anchors, head.offsets, self._au0), pts)
+            self._rigid_pts = (key, pts, zero)
+        weights = None
+        if opt.rigid_blink_fade is not None:
+            lo, hi = opt.rigid_blink_fade
+            e = float(th[AU][ActionUnit.EYES_CLOSED] - self._au0[ActionUnit.EYES_CLOSED])
+            weights = np.ones(len(RIGID_LANDMARKS))
+            weights[RIGID_OUTER_EYE_ROWS] = min(1.0, max(0.0, (hi - e) / (hi - lo)))
         p0 = th[:N_POSE].copy()
         if self._rigid_last is not None:  # from the last frame's rigid pitch: fewer steps
             p0[0] = self._rigid_last
         # three Gauss-Newton steps from the cascade's pose (and the last rigid pitch): within
         # 1e-4 degrees of the converged fit on the clips, for a third of its cost
-        p = rigid_pose(self._rigid_pts[1], np.ascontiguousarray(lms[RIGID_LANDMARKS]), p0, 3)
+        p = rigid_pose(self._rigid_pts[1], np.ascontiguousarray(lms[RIGID_LANDMARKS]), p0, 3,
+                       weights)
         pose = th[:N_POSE].copy()
         if not np.isfinite(p[0]) or abs(p[0] - th[0]) >= 0.35:  # 20 degrees: the fit's
             self._rigid_last = None
             return pose
         self._rigid_last = float(p[0])
+        if own_zero:
+            pose[0] = p[0] + self._rigid_pts[2]
+            return pose
         if self._pitch_offset is None:  # the cascade's pitch until the zero is known
             if self._fits_well(err):
                 self._pitch_gaps.append(float(th[0] - p[0]))
-            if len(self._pitch_gaps) >= max(1, self.options.calibration_frames):
+            if len(self._pitch_gaps) >= max(1, opt.calibration_frames):
                 self._pitch_offset = float(np.median(self._pitch_gaps))
             return pose
         # then a cross-fade over RIGID_FADE_FRAMES tracked frames: the head does not jump

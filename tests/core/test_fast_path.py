@@ -252,12 +252,136 @@ def test_rigid_pose_recovers_a_known_pose():
     np.testing.assert_allclose(got, truth, atol=1e-6)
 
 
+def test_rigid_pose_weights_leave_out_a_point_that_weighs_nothing():
+    """A point of weight 0 does not pull the fit; of weight 1 it does."""
+    from service.core.face import _project_pose, rigid_pose
+
+    rng = np.random.default_rng(4)
+    pts = rng.normal(size=(8, 3))
+    truth = np.array([0.15, 0.2, -0.05, 320.0, 240.0, 80.0])
+    flat = np.empty(16)
+    _project_pose(truth, pts, flat)
+    tgt = flat.reshape(8, 2).copy()
+    tgt[3, 1] += 12.0  # one point pulled off
+    start = np.array([0.0, 0.0, 0.0, 300.0, 250.0, 70.0])
+    w = np.ones(8)
+    w[3] = 0.0
+    np.testing.assert_allclose(rigid_pose(pts, tgt, start, 30, w), truth, atol=1e-6)
+    assert abs(rigid_pose(pts, tgt, start, 30)[0] - truth[0]) > 0.01
+
+
+def _rigid_scene(model, su_delta, pitch, yaw=0.1, roll=0.05):
+    """A tracker, a fit's parameters whose shape units are the mean plus ``su_delta``, and
+    landmarks whose rigid points are that neutral face's at ``pitch`` (the rest: the mesh's
+    read-out)."""
+    from service.core.face import (
+        N_PARAMS,
+        N_POSE,
+        RIGID_LANDMARKS,
+        _project_pose,
+        rigid_model_points,
+    )
+
+    tr = Tracker(model, TrackerOptions())
+    th = np.zeros(N_PARAMS)
+    th[SU] = model.su_mean + su_delta
+    th[:N_POSE] = [pitch, yaw, roll, 320.0, 240.0, 90.0]
+    head = model.heads["ibug68"]
+    g = model.geom
+    pts = rigid_model_points(th, g._flat_mean, g._flat_basis, head.anchors, head.offsets,
+                             np.zeros(7))
+    flat = np.empty(2 * len(pts))
+    _project_pose(th[:N_POSE], pts, flat)
+    lms = np.zeros((68, 2))
+    lms[RIGID_LANDMARKS] = flat.reshape(-1, 2)
+    return tr, th, lms, head
+
+
+def test_the_rigid_pitch_reads_a_frontal_face_as_the_population_would(model):
+    """The rigid pitch's zero (``rigid_zero="shape"``): where the person's eyes and nose sit
+    higher or lower than the population's (``face.PITCH_AMBIGUOUS_SU``), the person's frontal
+    face reads as the pitch the population's eyes and nose would read for it, and the pitch
+    then moves as the person's own rigid fit; with the population's, it is the rigid fit. The
+    session-8 zero reports the person's own rigid fit."""
+    from service.core.face import (
+        N_POSE,
+        PITCH_AMBIGUOUS_SU,
+        RIGID_LANDMARKS,
+        rigid_model_points,
+        rigid_pose,
+    )
+
+    d = np.zeros(14)
+    d[[0, 5, 13]] = (0.2, -0.1, 0.15)  # other units are the person's in either geometry
+    for pitch in (-0.1, 0.0, 0.12):
+        tr, th, lms, head = _rigid_scene(model, d, pitch)
+        np.testing.assert_allclose(tr._rigid_pitch(th, lms, head, 0.0)[0], pitch, atol=1e-6)
+    d[PITCH_AMBIGUOUS_SU] = (0.15, -0.1)  # the eyes higher, the nose lower: another face
+    readings = []
+    for pitch in (-0.1, 0.0, 0.12):
+        tr, th, lms, head = _rigid_scene(model, d, pitch)
+        readings.append(tr._rigid_pitch(th, lms, head, 0.0)[0] - pitch)
+        s8 = Tracker(model, TrackerOptions(rigid_zero="cascade"))
+        s8._pitch_offset = 0.0
+        s8._rigid_faded = 10 ** 6
+        np.testing.assert_allclose(s8._rigid_pitch(th, lms, head, 0.0)[0], pitch, atol=1e-6)
+    np.testing.assert_allclose(readings, readings[1], atol=1e-6)  # one offset at every pitch
+    # seen frontally, the offset is the population's reading of the face
+    tr, th, lms, head = _rigid_scene(model, d, 0.0, 0.0, 0.0)
+    g = model.geom
+    geo = th.copy()
+    geo[N_POSE + PITCH_AMBIGUOUS_SU] = model.su_mean[PITCH_AMBIGUOUS_SU]
+    pop = rigid_model_points(geo, g._flat_mean, g._flat_basis, head.anchors, head.offsets,
+                             np.zeros(7))
+    direct = rigid_pose(pop, np.ascontiguousarray(lms[RIGID_LANDMARKS]), th[:N_POSE].copy(),
+                        20)[0]
+    np.testing.assert_allclose(tr._rigid_pitch(th, lms, head, 0.0)[0], direct, atol=1e-6)
+    np.testing.assert_allclose(readings[1], direct, atol=1e-6)
+    assert abs(direct) > np.radians(3.0)  # and it is not small
+
+
+def test_closed_lids_fade_the_outer_eye_corners_out_of_the_rigid_pitch(model):
+    """Outer corners pulled down by a closing lid move the pitch while the eyes are open,
+    and not once "eyes closed" is past the fade's upper end."""
+    from service.core.candide import ActionUnit
+
+    tr, th, lms, head = _rigid_scene(model, np.zeros(14), 0.05)
+    moved = lms.copy()
+    moved[[36, 45], 1] += 6.0
+    k = AU.start + int(ActionUnit.EYES_CLOSED)
+    open_, closed = th.copy(), th.copy()
+    closed[k] = TrackerOptions().rigid_blink_fade[1] + 0.05
+    assert abs(tr._rigid_pitch(open_, moved, head, 0.0)[0] - 0.05) > np.radians(0.5)
+    tr._rigid_last = None
+    np.testing.assert_allclose(tr._rigid_pitch(closed, moved, head, 0.0)[0], 0.05, atol=1e-5)
+    off = Tracker(model, TrackerOptions(rigid_blink_fade=None))
+    assert abs(off._rigid_pitch(closed, moved, head, 0.0)[0] - 0.05) > np.radians(0.5)
+
+
 def test_rigid_pitch_option_changes_only_the_reported_pitch(model, clip_frames):
-    """The rigid pitch takes over once its zero is known (the cascade's pitch until then),
+    """The rigid pitch (its own zero, the default) is reported from the first tracked frame,
     and changes nothing but the pitch."""
+    a = Tracker(model, TrackerOptions(rigid_pitch=False))
+    b = Tracker(model, TrackerOptions())
+    differ = 0
+    for i, f in enumerate(clip_frames[:8]):
+        ra, rb = a.track(f, i * 40), b.track(f, i * 40)
+        assert str(ra.status) == str(rb.status) == "tracking"
+        np.testing.assert_array_equal(ra.points, rb.points)
+        np.testing.assert_array_equal(ra.action_units, rb.action_units)
+        pa, pb = ra.pose.as_array(), rb.pose.as_array()
+        np.testing.assert_array_equal(pa[1:], pb[1:])
+        assert abs(pa[0] - pb[0]) < 0.35
+        differ += pa[0] != pb[0]
+    assert differ == 8
+
+
+def test_the_session_8_rigid_zero_takes_over_once_known(model, clip_frames):
+    """``rigid_zero="cascade"``: the cascade's pitch until the zero is known, then the rigid
+    one's, and nothing but the pitch changes."""
     n_cal = 5
     a = Tracker(model, TrackerOptions(rigid_pitch=False, calibration_frames=n_cal))
-    b = Tracker(model, TrackerOptions(rigid_pitch=True, calibration_frames=n_cal))
+    b = Tracker(model, TrackerOptions(rigid_zero="cascade", calibration_frames=n_cal))
     gaps, same, differ = [], 0, 0
     for i, f in enumerate(clip_frames[:16]):
         ra, rb = a.track(f, i * 40), b.track(f, i * 40)

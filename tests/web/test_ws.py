@@ -441,8 +441,9 @@ def test_reduced_decode_setting_tracks_the_same_face(app_factory, clip_frames):
 
 
 def test_fine_landmarks_setting(app_factory, clip_frames):
-    """FACETRACK_FINE_LANDMARKS (default on) against off: the same fit (pose), other landmarks
-    (the fine refinement's), a correction's size apart."""
+    """FACETRACK_FINE_LANDMARKS (default on) against off: the same fit (pose but its pitch,
+    which the rigid fit reads off the landmarks), other landmarks (the fine refinement's), a
+    correction's size apart."""
     import cv2
 
     big = [cv2.imencode(".jpg", cv2.resize(f, (640, 480)))[1].tobytes() for f in clip_frames[:8]]
@@ -460,7 +461,9 @@ def test_fine_landmarks_setting(app_factory, clip_frames):
     moved = []
     for a, b in zip(on, off, strict=True):
         assert a["status"] == b["status"] == "tracking"
-        assert a["pose"] == b["pose"]
+        assert {k: v for k, v in a["pose"].items() if k != "rx"} == \
+            {k: v for k, v in b["pose"].items() if k != "rx"}
+        assert abs(a["pose"]["rx"] - b["pose"]["rx"]) < 0.05  # under 3 degrees
         la, lb = np.array(a["landmarks"]), np.array(b["landmarks"])
         iod = np.linalg.norm(la[36] - la[45])
         moved.append(np.linalg.norm(la - lb, axis=1).mean() / iod)
