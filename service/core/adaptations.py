@@ -97,8 +97,8 @@ IBUG68_MIRROR = np.array(
 
 
 def _fit_one(args: tuple[Annotated, str]) -> tuple[NDArray[np.float64] | None, float, str]:
-    ann, wfm_path = args
-    geom = _geometry(wfm_path)
+    ann, wfm_path, depth_scale = args
+    geom = _geometry(wfm_path, depth_scale)
     if ann.iod < MIN_IOD:
         return None, float("nan"), f"face too small (IOD {ann.iod:.1f} px)"
     t, v, w = markup_targets(ann)
@@ -110,13 +110,15 @@ def _fit_one(args: tuple[Annotated, str]) -> tuple[NDArray[np.float64] | None, f
     return fit.theta, fit.residual, ""
 
 
-_GEOM_CACHE: dict[str, FaceGeometry] = {}
+_GEOM_CACHE: dict[tuple[str, float], FaceGeometry] = {}
 
 
-def _geometry(wfm_path: str) -> FaceGeometry:
-    if wfm_path not in _GEOM_CACHE:
-        _GEOM_CACHE[wfm_path] = FaceGeometry.from_wireframe(load_wfm(wfm_path))
-    return _GEOM_CACHE[wfm_path]
+def _geometry(wfm_path: str, depth_scale: float = 1.0) -> FaceGeometry:
+    key = (wfm_path, float(depth_scale))
+    if key not in _GEOM_CACHE:
+        g = FaceGeometry.from_wireframe(load_wfm(wfm_path))
+        _GEOM_CACHE[key] = g if depth_scale == 1.0 else g.depth_scaled(depth_scale)
+    return _GEOM_CACHE[key]
 
 
 def fit_dataset(
@@ -126,8 +128,9 @@ def fit_dataset(
     n_workers: int = 2,
     progress: Callable[[int, int], None] | None = None,
     anns: Sequence[Annotated] | None = None,
+    depth_scale: float = 1.0,
 ) -> tuple[list[Adaptation], list[tuple[Annotated, str]]]:
-    """Fit CANDIDE-3 to every annotated face.
+    """Fit CANDIDE-3 (its depth times ``depth_scale``) to every annotated face.
 
     Returns
     -------
@@ -137,7 +140,7 @@ def fit_dataset(
     items = list(iter_dataset(data_dir)) if anns is None else list(anns)
     accepted: list[Adaptation] = []
     rejected: list[tuple[Annotated, str]] = []
-    args = [(a, str(wfm_path)) for a in items]
+    args = [(a, str(wfm_path), float(depth_scale)) for a in items]
     if n_workers > 1:
         with ProcessPoolExecutor(n_workers) as ex:
             results = ex.map(_fit_one, args, chunksize=16)
@@ -147,7 +150,7 @@ def fit_dataset(
                     progress(k + 1, len(items))
     else:
         for k, a in enumerate(items):
-            _collect(a, _fit_one((a, str(wfm_path))), accepted, rejected)
+            _collect(a, _fit_one((a, str(wfm_path), float(depth_scale))), accepted, rejected)
             if progress:
                 progress(k + 1, len(items))
     for a, why in rejected:

@@ -76,6 +76,20 @@ class FaceGeometry:
             faces=_ro(wf.faces),
         )
 
+    def depth_scaled(self, k: float) -> FaceGeometry:
+        """The geometry with every depth (``z``: the mean shape's and the units') times ``k``.
+
+        CANDIDE-3's nose is about 0.87 as deep as MediaPipe FaceMesh's mean face, against
+        the eye corners' distance (``BuildOptions.depth_scale``).
+        """
+        s = np.array([1.0, 1.0, float(k)])
+        return FaceGeometry(
+            mean=_ro(self.mean * s),
+            shape_basis=_ro(self.shape_basis * s[None, :, None]),
+            au_basis=_ro(self.au_basis * s[None, :, None]),
+            faces=self.faces,
+        )
+
     def subset(self, idx: NDArray[np.int64]) -> FaceGeometry:
         """The geometry restricted to the vertices ``idx`` (faces dropped)."""
         return FaceGeometry(

@@ -233,6 +233,11 @@ class BuildOptions:
     open_mouth_gap: float = 0.2
     open_mouth_copies: int = 1
     max_images: int | None = None  # a seeded subsample of the faces (quick experiments)
+    #: CANDIDE-3's depths (the mean shape's and every unit's z) are multiplied by this before
+    #: the fits and everything after them (``FaceGeometry.depth_scaled``). CANDIDE-3's nose
+    #: tip stands 0.42 of the outer eye corners' distance in front of them, MediaPipe
+    #: FaceMesh's mean face's 0.48; a flatter face reads a turn or a nod as a larger angle.
+    depth_scale: float = 1.0
 
 
 def _landmark_vertices() -> NDArray[np.int64]:
@@ -252,7 +257,8 @@ def _box_to_pose(adaptations: list[Adaptation]) -> NDArray[np.float64]:
     return np.array([np.median(rows_x), np.median(rows_y), np.median(rows_s)])
 
 
-def _cached_fits(data: Path, wfm: Path, anns, n_workers: int, progress):
+def _cached_fits(data: Path, wfm: Path, anns, n_workers: int, progress,
+                 depth_scale: float = 1.0):
     """``fit_dataset`` with an on-disk cache keyed by the markups, fitting code and limits."""
     import pickle
 
@@ -263,6 +269,8 @@ def _cached_fits(data: Path, wfm: Path, anns, n_workers: int, progress):
     for src in (fitting.__file__, ann_mod.__file__, wfm):
         h.update(Path(src).read_bytes())
     h.update(repr((adaptations.MAX_FIT_RESIDUAL, adaptations.MIN_IOD)).encode())
+    if depth_scale != 1.0:
+        h.update(repr(("depth_scale", float(depth_scale))).encode())
     for a in anns:
         h.update(str(a.image_path).encode())
         h.update(np.round(a.points, 3).tobytes())
@@ -273,7 +281,8 @@ def _cached_fits(data: Path, wfm: Path, anns, n_workers: int, progress):
                 return pickle.load(f)
         except (OSError, pickle.UnpicklingError, EOFError, AttributeError):
             log.warning("ignoring unreadable fit cache %s", cache)
-    res = fit_dataset(data, wfm, n_workers=n_workers, progress=progress, anns=anns)
+    res = fit_dataset(data, wfm, n_workers=n_workers, progress=progress, anns=anns,
+                      depth_scale=depth_scale)
     cache.parent.mkdir(parents=True, exist_ok=True)
     tmp = cache.with_suffix(".tmp")
     with tmp.open("wb") as f:
@@ -311,6 +320,8 @@ def build_model(
     wfm = data / "candide3" / "candide3.wfm"
     t0 = time.perf_counter()
     geom = FaceGeometry.from_wireframe(load_wfm(wfm))
+    if options.depth_scale != 1.0:
+        geom = geom.depth_scaled(options.depth_scale)
     rng = np.random.default_rng(options.seed)
 
     from .annotations import iter_dataset
@@ -335,7 +346,8 @@ def build_model(
         accepted = [ad for ad in options.fits[0] if id(ad.ann) in keep]
         rejected = [(a, w) for a, w in options.fits[1] if id(a) in keep]
     else:
-        accepted, rejected = _cached_fits(data, wfm, anns, options.n_workers, fit_progress)
+        accepted, rejected = _cached_fits(data, wfm, anns, options.n_workers, fit_progress,
+                                          options.depth_scale)
     t_fit = time.perf_counter() - t0
     say(f"fits: {len(accepted)} accepted, {len(rejected)} rejected ({t_fit:.0f} s)")
     reasons: dict[str, int] = {}

@@ -127,3 +127,25 @@ def test_geometry_arrays_read_only(wireframe):
     g = FaceGeometry.from_wireframe(wireframe)
     with pytest.raises(ValueError):
         g.mean[0, 0] = 1.0
+
+
+def test_a_depth_scaled_geometry_moves_only_depths(wireframe, data_dir):
+    """``depth_scaled`` multiplies every z (mean and units) and leaves x and y; the fits'
+    geometry (``adaptations._geometry``) is the same scaled one."""
+    from service.core.adaptations import _geometry
+
+    g = FaceGeometry.from_wireframe(wireframe)
+    d = g.depth_scaled(1.3)
+    np.testing.assert_array_equal(d.mean[:, :2], g.mean[:, :2])
+    np.testing.assert_allclose(d.mean[:, 2], 1.3 * g.mean[:, 2])
+    for a, b in ((d.shape_basis, g.shape_basis), (d.au_basis, g.au_basis)):
+        np.testing.assert_array_equal(a[:, :2], b[:, :2])
+        np.testing.assert_allclose(a[:, 2], 1.3 * b[:, 2])
+    rng = np.random.default_rng(0)
+    su, au = rng.normal(0, 0.1, 14), rng.normal(0, 0.2, 7)
+    np.testing.assert_allclose(d.vertices(su, au), g.vertices(su, au) * [1.0, 1.0, 1.3])
+    wfm = str(data_dir / "candide3" / "candide3.wfm")
+    np.testing.assert_allclose(_geometry(wfm, 1.3).mean, d.mean)
+    np.testing.assert_array_equal(_geometry(wfm).mean, g.mean)
+    with pytest.raises(ValueError):
+        d.mean[0, 2] = 1.0
