@@ -339,7 +339,8 @@ def main(argv=None) -> int:
         # pitch/expression coupling (TrackerOptions.decouple_pitch); iterK: the cascade's last
         # stage K more times (TrackerOptions.extra_iterations); s8zero: the rigid pitch's zero
         # from the cascade's (TrackerOptions.rigid_zero="cascade", session 8's); noblink: the
-        # outer eye corners weigh 1 whatever the lids do (TrackerOptions.rigid_blink_fade=None)
+        # outer eye corners weigh 1 whatever the lids do (TrackerOptions.rigid_blink_fade=None);
+        # depth1: CANDIDE-3's own depth in the rigid fit (TrackerOptions.rigid_depth=1.0)
         if flags & {"joint", "joint51"}:
             JOINT[name] = np.arange(17, 68) if "joint51" in flags else np.arange(68)
         models[name] = (m, TrackerOptions(rigid_pitch="cascade" not in flags,
@@ -348,6 +349,8 @@ def main(argv=None) -> int:
                                           else "shape",
                                           rigid_blink_fade=None if "noblink" in flags
                                           else TrackerOptions().rigid_blink_fade,
+                                          rigid_depth=1.0 if "depth1" in flags
+                                          else TrackerOptions().rigid_depth,
                                           extra_iterations=extra_iterations(flags)))
     res: dict = {"command": " ".join(sys.argv)}
     sections = set(args.sections.split(","))

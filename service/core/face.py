@@ -181,6 +181,11 @@ RIGID_LANDMARKS = np.array([36, 39, 42, 45, 27, 28, 29, 30], dtype=np.int64)
 #: Rows of ``RIGID_LANDMARKS`` that are outer eye corners: a closing lid moves them in the
 #: refined markup (BENCHMARKS.md, issue 10 session 10), so the rigid fit fades them out.
 RIGID_OUTER_EYE_ROWS = np.array([0, 3], dtype=np.int64)
+#: CANDIDE-3's nose tip stands 0.42 of the outer eye corners' distance in front of them,
+#: MediaPipe FaceMesh's mean face's 0.48 (``out/mediapipe_canonical.json``, the mean mesh of
+#: 600 training stills): the tracker's rigid pitch poses a neutral face this much deeper, so
+#: that a nod reads as large as it is (BENCHMARKS.md, issue 10 session 11).
+RIGID_DEPTH_SCALE = 1.15
 #: Shape units a 2-D fit of the rigid points cannot tell from a pitch: the eyes' and the
 #: nose's vertical positions (``candide3.wfm`` shape units 2 and 8). The tracker's rigid pitch
 #: holds them at the population's mean (BENCHMARKS.md, issue 10 session 11).

@@ -24,6 +24,7 @@ from .face import (
     AU,
     N_POSE,
     PITCH_AMBIGUOUS_SU,
+    RIGID_DEPTH_SCALE,
     RIGID_LANDMARKS,
     RIGID_OUTER_EYE_ROWS,
     SU,
@@ -118,12 +119,18 @@ class TrackerOptions:
         shape units a 2-D fit cannot tell from a pitch, :data:`face.PITCH_AMBIGUOUS_SU`, the
         eyes' and the nose's vertical positions, at the population's mean), reported from
         the first tracked frame. The calibration's shape units trade those two off against
-        the pitch; with it, the real clips' people facing the camera read within 2.3 degrees
+        the pitch; with it, the real clips' people facing the camera read within 1.9 degrees
         of MediaPipe's 3-D pose instead of 2.5-8.3 below it (BENCHMARKS.md, issue 10 session
         11). ``"cascade"`` (session 8): the person's rigid fit plus the median of the
         cascade's pitch minus the rigid one over the first ``calibration_frames`` well-fitted
         frames (the cascade's pitch is reported until then, and the two are cross-faded over
         the next ``RIGID_FADE_FRAMES``).
+    rigid_depth : float
+        The rigid fit's neutral face has its depths times this (:data:`face.RIGID_DEPTH_SCALE`,
+        1.15: CANDIDE-3's nose is 0.87 as deep as FaceMesh's mean face's). On the real clips
+        against MediaPipe's 3-D pose, 1.15 brings the pitch's slope from 0.97-1.22 to
+        0.89-1.11, its sd down on all five and the mean gap down on all five (BENCHMARKS.md,
+        issue 10 session 11); 1.0 is CANDIDE-3's own.
     rigid_blink_fade : (float, float) or None
         The outer eye corners' weight in the rigid fit falls from 1 to 0 as the "eyes closed"
         unit (off the person's resting value) goes from the first value to the second: a
@@ -156,6 +163,7 @@ class TrackerOptions:
     fine_landmarks: bool = True
     rigid_pitch: bool = True
     rigid_zero: str = "shape"
+    rigid_depth: float = RIGID_DEPTH_SCALE
     rigid_blink_fade: tuple[float, float] | None = (0.2, 0.5)
     decouple_pitch: bool = False
 
@@ -174,6 +182,8 @@ class TrackerOptions:
             raise ValueError(f"extra_iterations must be >= 0, got {self.extra_iterations}")
         if self.rigid_zero not in ("shape", "cascade"):
             raise ValueError(f"rigid_zero must be 'shape' or 'cascade', got {self.rigid_zero!r}")
+        if not 0.5 <= self.rigid_depth <= 2.0:
+            raise ValueError(f"rigid_depth must be in [0.5, 2], got {self.rigid_depth}")
         f = self.rigid_blink_fade
         if f is not None and not (len(f) == 2 and float(f[0]) < float(f[1])):
             raise ValueError(f"rigid_blink_fade must be None or (lo, hi) with lo < hi, got {f!r}")
@@ -678,13 +688,14 @@ class Tracker:
         if self._rigid_pts is None or self._rigid_pts[0] != key:
             g = self.model.geom
             fm, fb = g._flat_mean, g._flat_basis  # type: ignore[attr-defined]
-            pts = rigid_model_points(th, fm, fb, head.anchors, head.offsets, self._au0)
+            depth = np.array([1.0, 1.0, opt.rigid_depth])
+            pts = rigid_model_points(th, fm, fb, head.anchors, head.offsets, self._au0) * depth
             zero = 0.0
             if own_zero:  # the pitch the population's eyes and nose read for this face
                 geo = th.copy()
                 geo[N_POSE + PITCH_AMBIGUOUS_SU] = self.model.su_mean[PITCH_AMBIGUOUS_SU]
-                zero = frontal_pitch_of(
-                    rigid_model_points(geo, fm, fb, head.anchors, head.offsets, self._au0), pts)
+                zero = frontal_pitch_of(rigid_model_points(
+                    geo, fm, fb, head.anchors, head.offsets, self._au0) * depth, pts)
             self._rigid_pts = (key, pts, zero)
         weights = None
         if opt.rigid_blink_fade is not None:

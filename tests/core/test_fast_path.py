@@ -270,10 +270,10 @@ def test_rigid_pose_weights_leave_out_a_point_that_weighs_nothing():
     assert abs(rigid_pose(pts, tgt, start, 30)[0] - truth[0]) > 0.01
 
 
-def _rigid_scene(model, su_delta, pitch, yaw=0.1, roll=0.05):
+def _rigid_scene(model, su_delta, pitch, yaw=0.1, roll=0.05, depth=None):
     """A tracker, a fit's parameters whose shape units are the mean plus ``su_delta``, and
-    landmarks whose rigid points are that neutral face's at ``pitch`` (the rest: the mesh's
-    read-out)."""
+    landmarks whose rigid points are that neutral face's (its depths times ``depth``, by
+    default the rigid fit's) at ``pitch`` (the rest: zeros)."""
     from service.core.face import (
         N_PARAMS,
         N_POSE,
@@ -288,8 +288,9 @@ def _rigid_scene(model, su_delta, pitch, yaw=0.1, roll=0.05):
     th[:N_POSE] = [pitch, yaw, roll, 320.0, 240.0, 90.0]
     head = model.heads["ibug68"]
     g = model.geom
+    k = TrackerOptions().rigid_depth if depth is None else depth
     pts = rigid_model_points(th, g._flat_mean, g._flat_basis, head.anchors, head.offsets,
-                             np.zeros(7))
+                             np.zeros(7)) * [1.0, 1.0, k]
     flat = np.empty(2 * len(pts))
     _project_pose(th[:N_POSE], pts, flat)
     lms = np.zeros((68, 2))
@@ -332,12 +333,30 @@ def test_the_rigid_pitch_reads_a_frontal_face_as_the_population_would(model):
     geo = th.copy()
     geo[N_POSE + PITCH_AMBIGUOUS_SU] = model.su_mean[PITCH_AMBIGUOUS_SU]
     pop = rigid_model_points(geo, g._flat_mean, g._flat_basis, head.anchors, head.offsets,
-                             np.zeros(7))
-    direct = rigid_pose(pop, np.ascontiguousarray(lms[RIGID_LANDMARKS]), th[:N_POSE].copy(),
-                        20)[0]
+                             np.zeros(7)) * [1.0, 1.0, TrackerOptions().rigid_depth]
+    direct = rigid_pose(np.ascontiguousarray(pop), np.ascontiguousarray(lms[RIGID_LANDMARKS]),
+                        th[:N_POSE].copy(), 20)[0]
     np.testing.assert_allclose(tr._rigid_pitch(th, lms, head, 0.0)[0], direct, atol=1e-6)
     np.testing.assert_allclose(readings[1], direct, atol=1e-6)
     assert abs(direct) > np.radians(3.0)  # and it is not small
+
+
+def test_a_deeper_rigid_face_reads_a_nod_as_a_smaller_angle(model):
+    """``rigid_depth``: CANDIDE-3's own depth (1.0) recovers the pitch a CANDIDE-3 face was
+    posed at; the default, deeper face reads the same image as a smaller nod, by about the
+    depth's ratio, and a frontal one as frontal."""
+    d = np.zeros(14)
+    for pitch in (-0.15, 0.0, 0.15):
+        _, th, lms, head = _rigid_scene(model, d, pitch, depth=1.0)
+        own = Tracker(model, TrackerOptions(rigid_depth=1.0))
+        np.testing.assert_allclose(own._rigid_pitch(th, lms, head, 0.0)[0], pitch, atol=1e-6)
+        deep = Tracker(model, TrackerOptions())._rigid_pitch(th, lms, head, 0.0)[0]
+        if pitch == 0.0:
+            assert abs(deep) < np.radians(0.2)  # turned 6 degrees: nearly frontal
+        else:
+            ratio = deep / pitch
+            k = TrackerOptions().rigid_depth
+            assert 0.8 / k < ratio < 1.1 / k, ratio
 
 
 def test_closed_lids_fade_the_outer_eye_corners_out_of_the_rigid_pitch(model):
