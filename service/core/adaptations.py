@@ -96,7 +96,7 @@ IBUG68_MIRROR = np.array(
     + [64, 63, 62, 61, 60, 67, 66, 65], dtype=np.int64)
 
 
-def _fit_one(args: tuple[Annotated, str]) -> tuple[NDArray[np.float64] | None, float, str]:
+def _fit_one(args: tuple[Annotated, str, float]) -> tuple[NDArray[np.float64] | None, float, str]:
     ann, wfm_path, depth_scale = args
     geom = _geometry(wfm_path, depth_scale)
     if ann.iod < MIN_IOD:
