@@ -596,7 +596,7 @@ def sample_descriptors(
     """
     m = maps if maps.dtype == np.float32 else maps.astype(np.float32)
     pts = np.ascontiguousarray(points, dtype=np.float64)
-    return _sample(np.ascontiguousarray(m), pts, spec.cell_offsets_first * dilation, spec.cell,
+    return _sample(np.ascontiguousarray(m), pts, spec.cell_offsets_first, spec.cell,
                    spec.grid, np.float32(spec.clip), int(dilation))
 
 
@@ -631,7 +631,8 @@ def interpolate_point(
 ) -> None:
     """One landmark's raw descriptor at frame pixel ``(px, py)`` into ``out`` (compiled).
 
-    Its cells are ``dilation * cell`` pixels apart, ``first_offset`` the first one's offset.
+    Its cells are ``dilation * cell`` pixels apart; ``first_offset`` is the first one's offset
+    at dilation 1 (``FrameSpec.cell_offsets_first``), so ``dilation`` times it here.
 
     With :func:`normalise_rows`, the one implementation of the sampling:
     :func:`sample_descriptors` (training) and the per-frame cascade kernel
@@ -644,8 +645,9 @@ def interpolate_point(
     hi = g - 1.001 - span
     one = np.float32(1.0)
     # landmark -> stride-2 grid coordinate of its first cell; cells sit at whole steps
-    fx64 = (px + first_offset) * 0.5 - (cell / 2 - 0.5) * 0.5
-    fy64 = (py + first_offset) * 0.5 - (cell / 2 - 0.5) * 0.5
+    off = first_offset * dilation
+    fx64 = (px + off) * 0.5 - (cell / 2 - 0.5) * 0.5
+    fy64 = (py + off) * 0.5 - (cell / 2 - 0.5) * 0.5
     fx64 = min(max(fx64, 0.0), hi)
     fy64 = min(max(fy64, 0.0), hi)
     ix = int(fx64)

@@ -21,9 +21,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import settings
-from .adaptations import Adaptation, fit_dataset, make_crops, mean_shape, mirror_permutation
+from .adaptations import (
+    Adaptation,
+    _geometry,
+    fit_dataset,
+    make_crops,
+    mean_shape,
+    mirror_permutation,
+)
 from .annotations import IBUG68, IMM58
-from .candide import load_wfm
 from .face import AU, N_AU, SU, FaceGeometry
 from .features import FrameSpec, warm_up
 from .refine import LandmarkRefiner
@@ -319,9 +325,7 @@ def build_model(
     data = Path(data_dir) if data_dir else settings.data_dir()
     wfm = data / "candide3" / "candide3.wfm"
     t0 = time.perf_counter()
-    geom = FaceGeometry.from_wireframe(load_wfm(wfm))
-    if options.depth_scale != 1.0:
-        geom = geom.depth_scaled(options.depth_scale)
+    geom = _geometry(str(wfm), options.depth_scale)  # the fits' own
     rng = np.random.default_rng(options.seed)
 
     from .annotations import iter_dataset

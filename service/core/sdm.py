@@ -480,8 +480,8 @@ def _cascade(maps, aff, theta0, flat_mean, flat_basis, weights_q, weights_scale,
              dilations, first_offset, cell, grid, clip, frozen_lo, frozen_hi):
     """All stages from ``theta0`` on given maps; parameters ``frozen_lo:frozen_hi`` stay.
 
-    ``first_offset``: the first cell's offset at dilation 1 (stage ``k``'s is times
-    ``dilations[k]``).
+    ``first_offset``: the first cell's offset at dilation 1 (:func:`interpolate_point`
+    scales it by stage ``k``'s ``dilations[k]``).
     """
     n_stages, n_par, d = weights_q.shape
     n_pts = flat_mean.shape[0] // 3
@@ -495,14 +495,13 @@ def _cascade(maps, aff, theta0, flat_mean, flat_basis, weights_q, weights_scale,
         a00, a10, a20, a01, a11, a21 = projection_rows(th[0], th[1], th[2], th[5])
         v = flat_mean + np.dot(flat_basis, th[N_POSE:])  # the K vertices, as lgeom.project
         dil = dilations[k]
-        fo = first_offset * dil
         for p in range(n_pts):
             v0, v1, v2 = v[3 * p], v[3 * p + 1], v[3 * p + 2]
             ix = v0 * a00 + v1 * a10 + v2 * a20 + tx
             iy = v0 * a01 + v1 * a11 + v2 * a21 + ty
             fx = ix * aff[0, 0] + iy * aff[0, 1] + aff[0, 2]
             fy = ix * aff[1, 0] + iy * aff[1, 1] + aff[1, 2]
-            interpolate_point(maps, fx, fy, fo, cell, grid, desc[p], dil)
+            interpolate_point(maps, fx, fy, first_offset, cell, grid, desc[p], dil)
         normalise_rows(desc, clip)
         # the update, as cascade_step: weights_t @ phi + offset, from the int16 weights
         n = np.empty(n_par)

@@ -77,7 +77,7 @@ def test_a_dilated_descriptor_reads_further_for_as_many_numbers():
     g, nb, c = SPEC.grid, SPEC.n_bins, SPEC.cell
     px, py = 48.3, 47.6
     wide = np.empty(g * g * nb, np.float32)
-    interpolate_point(maps, px, py, SPEC.cell_offsets_first * 2, c, g, wide, 2)
+    interpolate_point(maps, px, py, SPEC.cell_offsets_first, c, g, wide, 2)
     shift = (g - 1) / 2 * c
     plain = np.empty(g * g * nb, np.float32)
     interpolate_point(maps, px - shift, py - shift, SPEC.cell_offsets_first, c, g, plain, 1)
