@@ -408,7 +408,8 @@ def bench_parser(out_name: str) -> argparse.ArgumentParser:
     ``--tables-from`` (print a saved run's tables)."""
     ap = argparse.ArgumentParser()
     ap.add_argument("--models", nargs="+", default=[f"current={settings.default_model_path()}"],
-                    help="name=path.npz[:norefine][,nocal][,nofine][,cascade][,iterK] ...")
+                    help="name=path.npz[:norefine][,nocal][,nofine][,cascade][,iterK][,nopredict]"
+                         "[,nodetect] ...")
     ap.add_argument("--out", type=Path, default=ROOT / "out" / out_name)
     ap.add_argument("--tables-from", type=Path, default=None)
     return ap
@@ -439,6 +440,15 @@ def extra_iterations(flags: set[str]) -> int:
     return iters[0] if iters else TrackerOptions().extra_iterations
 
 
+def predict_motion(flags: set[str]) -> float:
+    """``nopredict`` (0) or ``predictNN`` (NN / 100): ``TrackerOptions.predict_motion``, else
+    the default's."""
+    if "nopredict" in flags:
+        return 0.0
+    got = [int(f[7:]) / 100 for f in flags if f.startswith("predict") and f[7:].isdigit()]
+    return got[0] if got else TrackerOptions().predict_motion
+
+
 def parse_models(specs: list[str]) -> dict:
     """``name=path.npz[:flag,...]`` -> ``{name: (model, TrackerOptions)}``.
 
@@ -446,7 +456,9 @@ def parse_models(specs: list[str]) -> dict:
     without the fine refinement, nocal never calibrates the person's shape units (they are
     fitted afresh on every frame), cascade reports the cascade's own pitch
     (``TrackerOptions(rigid_pitch=False)``), iterK iterates the cascade's last stage K more
-    times (``TrackerOptions(extra_iterations=K)``; the default's is 2).
+    times (``TrackerOptions(extra_iterations=K)``; the default's is 2), nopredict starts each
+    tracked frame from the last pose (``predict_motion=0``; predictNN: NN / 100), nodetect
+    fits detections with the main cascade alone (``detect_cascade=False``).
     """
     models = {}
     for spec in specs:
@@ -458,6 +470,8 @@ def parse_models(specs: list[str]) -> dict:
                                        refine_landmarks="norefine" not in flags,
                                        fine_landmarks="nofine" not in flags,
                                        rigid_pitch="cascade" not in flags,
+                                       predict_motion=predict_motion(flags),
+                                       detect_cascade="nodetect" not in flags,
                                        calibration_frames=0 if "nocal" in flags else
                                        TrackerOptions().calibration_frames))
     return models

@@ -315,7 +315,13 @@ def tables(res: dict) -> str:
 
 
 def main(argv=None) -> int:
-    from eval_heldout import bench_parser, extra_iterations, parse_or_print, save_run
+    from eval_heldout import (
+        bench_parser,
+        extra_iterations,
+        parse_or_print,
+        predict_motion,
+        save_run,
+    )
 
     ap = bench_parser("pose.json")  # --models flags: see below
     ap.description = __doc__.splitlines()[0]
@@ -340,7 +346,8 @@ def main(argv=None) -> int:
         # stage K more times (TrackerOptions.extra_iterations); s8zero: the rigid pitch's zero
         # from the cascade's (TrackerOptions.rigid_zero="cascade", session 8's); noblink: the
         # outer eye corners weigh 1 whatever the lids do (TrackerOptions.rigid_blink_fade=None);
-        # depth1: CANDIDE-3's own depth in the rigid fit (TrackerOptions.rigid_depth=1.0)
+        # depth1: CANDIDE-3's own depth in the rigid fit (TrackerOptions.rigid_depth=1.0);
+        # nopredict: no motion prediction (TrackerOptions.predict_motion=0)
         if flags & {"joint", "joint51"}:
             JOINT[name] = np.arange(17, 68) if "joint51" in flags else np.arange(68)
         models[name] = (m, TrackerOptions(rigid_pitch="cascade" not in flags,
@@ -351,6 +358,7 @@ def main(argv=None) -> int:
                                           else TrackerOptions().rigid_blink_fade,
                                           rigid_depth=1.0 if "depth1" in flags
                                           else TrackerOptions().rigid_depth,
+                                          predict_motion=predict_motion(flags),
                                           extra_iterations=extra_iterations(flags)))
     res: dict = {"command": " ".join(sys.argv)}
     sections = set(args.sections.split(","))

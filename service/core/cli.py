@@ -63,6 +63,8 @@ def _cmd_build(args: argparse.Namespace) -> int:
         "fit_residual_median": round(info["fit_residual_median"], 4),
         "paper_variance_explained": info.get("paper_variance_explained"),
         "sdm_validation": [round(r["val_error_after"], 4) for r in info["sdm_report"]],
+        "detect_sdm_validation": [round(r["val_error_after"], 4)
+                                  for r in info.get("detect_sdm_report") or ()],
         "seconds": round(time.perf_counter() - t0, 1),
     }, indent=1))
     return 0

@@ -48,7 +48,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-MODEL_FORMAT = 4
+MODEL_FORMAT = 5
 DEFAULT_MODEL_NAME = settings.DEFAULT_MODEL_NAME
 
 
@@ -108,7 +108,12 @@ class ActiveModel:
     landmarks : ndarray of shape (K,), int64
         Vertices where descriptors are sampled.
     stages : tuple of SdmStage
-        The descent cascade.
+        The descent cascade, trained from tracking starts (the previous frame's pose).
+    detect_stages : tuple of SdmStage, or None
+        A second cascade, trained from detection starts only (a frontal face at a box's loose
+        position and size): the first pass of a fit from a detection, which the main
+        cascade then finishes (``Tracker._fit_from``). None in older models, whose one
+        cascade was trained on both kinds of start.
     quality : QualityModel
         Fit-error estimate.
     su_mean, su_sd : ndarray of shape (14,), float64
@@ -167,13 +172,20 @@ class ActiveModel:
     pitch_au: NDArray[np.float64] | None = None
     au_min: NDArray[np.float64] | None = None
     au_max: NDArray[np.float64] | None = None
+    detect_stages: tuple[SdmStage, ...] | None = None
 
-    def iterated_stages(self, extra: int) -> tuple[SdmStage, ...]:
-        """The stages with the last one ``extra`` more times (one tuple per ``extra``, kept)."""
+    def iterated_stages(self, extra: int, detect: bool = False) -> tuple[SdmStage, ...]:
+        """The stages with the last one ``extra`` more times (one tuple per call's arguments).
+
+        ``detect``: the detection cascade's stages (:attr:`detect_stages`).
+        """
         cache = self.__dict__.setdefault("_iterated", {})
-        got = cache.get(extra)
+        got = cache.get((extra, detect))
         if got is None:
-            got = cache[extra] = self.stages + (self.stages[-1],) * extra
+            st = self.detect_stages if detect else self.stages
+            if st is None:
+                raise ValueError("this model has no detection cascade")
+            got = cache[(extra, detect)] = st + (st[-1],) * extra
         return got
 
     @property
@@ -211,7 +223,14 @@ class BuildOptions:
 
     seed: int = 0
     n_workers: int = 2
-    sdm: SdmOptions = SdmOptions()
+    #: the main cascade; its starts are all "tracking" ones since session 12 (format 5): a
+    #: cascade trained on the previous frame's pose alone tracks the real clips 6-9 % closer
+    #: to the peers than one trained on both kinds of start (BENCHMARKS.md, issue 10)
+    sdm: SdmOptions = SdmOptions(track_fraction=1.0)
+    #: the detection cascade (``ActiveModel.detect_stages``; None: none, the main cascade is
+    #: then trained as ``sdm`` says and fits detections alone): detection starts only, its
+    #: first two stages' descriptor cells two cells apart (they reach twice as far)
+    detect_sdm: SdmOptions | None = SdmOptions(track_fraction=0.0, stage_dilations=(2, 2))
     spec: FrameSpec = FrameSpec()
     paper: bool = True
     person_filter: Callable[[str], bool] | None = None  # keep only these persons (CV folds)
@@ -424,6 +443,16 @@ def build_model(
         q_report = None
     del samples
     say(f"fit-quality threshold: {threshold:.3f}")
+    detect_stages, detect_report = None, None
+    if options.detect_sdm is not None:
+        t3 = time.perf_counter()
+        # its own generator: the main cascade, refinements and quality are the same with
+        # or without it
+        detect_stages, detect_report, _ = train_cascade(
+            greys, [c.theta for c in crops], [c.person for c in crops], geom, options.spec,
+            landmarks, su_mean, options.detect_sdm, np.random.default_rng([options.seed, 1]),
+            eval_vertices=IBUG68.vertices, progress=say)
+        t_sdm += time.perf_counter() - t3
     paper = None
     t_paper = 0.0
     if options.paper:
@@ -441,6 +470,7 @@ def build_model(
         "n_crops": len(crops),
         "fit_residual_median": float(np.median([a.residual for a in accepted])),
         "sdm_report": report,
+        "detect_sdm_report": detect_report,
         "refine_report": refine_report,
         "fine_report": fine_report,
         "quality_report": q_report,
@@ -462,6 +492,7 @@ def build_model(
         spec=options.spec,
         landmarks=_ro(landmarks),
         stages=tuple(stages),
+        detect_stages=None if detect_stages is None else tuple(detect_stages),
         quality=quality,
         su_mean=_ro(su_mean),
         su_sd=_ro(su.std(0)),
@@ -749,16 +780,19 @@ def save_model(model: ActiveModel, path: Path) -> None:
     for name, head in model.heads.items():
         arrays[f"head_{name}_anchors"] = head.anchors
         arrays[f"head_{name}_offsets"] = head.offsets
-    for k, st in enumerate(model.stages):
-        arrays[f"stage{k}_mu"] = st.mu
-        arrays[f"stage{k}_w"] = st.weights
-        arrays[f"stage{k}_b"] = st.bias
+    for prefix, stages in (("stage", model.stages), ("dstage", model.detect_stages or ())):
+        for k, st in enumerate(stages):
+            arrays[f"{prefix}{k}_mu"] = st.mu
+            arrays[f"{prefix}{k}_w"] = st.weights
+            arrays[f"{prefix}{k}_b"] = st.bias
     header = {
         "format": MODEL_FORMAT,
         "spec": model.spec.__dict__,
         "n_stages": len(model.stages),
         "alphas": [st.alpha for st in model.stages],
         "dilations": [st.dilation for st in model.stages],
+        "detect_alphas": [st.alpha for st in model.detect_stages or ()],
+        "detect_dilations": [st.dilation for st in model.detect_stages or ()],
         "q_bias": model.quality.bias,
         "q_log": model.quality.log_target,
         "q_extra": model.quality.n_extra,
@@ -810,7 +844,7 @@ def _load_refiner(name: str, a: dict, header: dict) -> LandmarkRefiner:
 
 #: Older formats :func:`load_model` can still read with ``accept_older`` (benchmarks that
 #: compare a new model with the previous one in one run).
-_READABLE_FORMATS = (2, 3)
+_READABLE_FORMATS = (2, 3, 4)
 
 
 def load_model(path: Path, *, with_skin: bool = True, accept_older: bool = False
@@ -820,7 +854,8 @@ def load_model(path: Path, *, with_skin: bool = True, accept_older: bool = False
     With ``with_skin`` the skin-colour model of the face finder is attached too (built into
     the model directory on first use). ``accept_older`` reads the previous format too
     (format 2: no landmark refinement, a linear fit-quality estimate; format 3: no fine
-    refinement, trained on crops of up to 60 px per model unit).
+    refinement, trained on crops of up to 60 px per model unit; format 4: no detection
+    cascade, its one cascade trained on tracking and detection starts alike).
 
     Raises
     ------
@@ -848,6 +883,12 @@ def load_model(path: Path, *, with_skin: bool = True, accept_older: bool = False
                  int(header.get("dilations", [1] * header["n_stages"])[k]))
         for k in range(header["n_stages"])
     )
+    d_alphas = header.get("detect_alphas", [])
+    detect_stages = tuple(
+        SdmStage(a[f"dstage{k}_mu"], a[f"dstage{k}_w"], a[f"dstage{k}_b"], d_alphas[k],
+                 int(header["detect_dilations"][k]))
+        for k in range(len(d_alphas))
+    ) or None
     paper = None
     if header.get("paper"):
         from .aam import aam_from_arrays
@@ -872,6 +913,7 @@ def load_model(path: Path, *, with_skin: bool = True, accept_older: bool = False
         spec=FrameSpec(**header["spec"]),
         landmarks=a["landmarks"],
         stages=stages,
+        detect_stages=detect_stages,
         quality=QualityModel(a["q_mu"], a["q_w"], header["q_bias"],
                              bool(header.get("q_log", False)), int(header.get("q_extra", 0))),
         su_mean=a["su_mean"],

@@ -60,6 +60,7 @@ class SdmOptions:
     #: :func:`features.sample_descriptors`); stages past the tuple's end use 1
     stage_dilations: tuple[int, ...] = ()
     reframe: bool = False  # recompute the frame at every stage (slower, see BENCHMARKS)
+    track_spread: float = 1.0  # the tracking starts' motion, times its default spread
 
     def __post_init__(self) -> None:
         if self.n_stages < 1 or self.n_perturb < 1:
@@ -137,18 +138,19 @@ def perturb_start(
     *,
     track: bool,
     calibrated: bool,
+    spread: float = 1.0,
 ) -> NDArray[np.float64]:
     """A start for the search: the true pose moved as in tracking or after a detection.
 
     Shape units start at the population mean (or at the true ones when ``calibrated``),
-    action units at zero.
+    action units at zero. ``spread`` scales the frame-to-frame motion's spread.
     """
     th = theta_gt.copy()
     s = theta_gt[5]
     if track:  # frame-to-frame motion
-        dt = rng.normal(0, 0.05, 2)
-        ds = rng.normal(0, 0.04)
-        drot = rng.normal(0, [0.06, 0.08, 0.05])
+        dt = rng.normal(0, 0.05 * spread, 2)
+        ds = rng.normal(0, 0.04 * spread)
+        drot = rng.normal(0, np.array([0.06, 0.08, 0.05]) * spread)
         th[0:3] = theta_gt[0:3] + drot
     else:  # detector start: frontal, loose position and size
         dt = rng.normal(0, 0.12, 2)
@@ -283,7 +285,8 @@ def train_cascade(
             track = rng.random() < options.track_fraction
             calib = rng.random() < options.calibrated_fraction
             samples.append(
-                _Sample(i, perturb_start(thetas[i], su_mean, rng, track=track, calibrated=calib))
+                _Sample(i, perturb_start(thetas[i], su_mean, rng, track=track, calibrated=calib,
+                                         spread=options.track_spread))
             )
     uniq = sorted(set(persons))
     val_persons = set(rng.choice(uniq, size=max(1, len(uniq) // 10), replace=False).tolist())

@@ -69,7 +69,9 @@ class TrackerOptions:
     max_candidates : int
         Detector candidates tried per re-detection.
     refine_passes : int
-        Extra cascade passes after a detection start.
+        Extra cascade passes after a detection start. With the model's detection cascade
+        (``detect_cascade``) that cascade makes the first pass and the main one this many
+        (at least one) from its result.
     extra_iterations : int
         The cascade's last stage applied this many more times to its own output, on the same
         face frame, in every fit. Trained stages after the fourth learn nothing (their
@@ -136,6 +138,20 @@ class TrackerOptions:
         unit (off the person's resting value) goes from the first value to the second: a
         closing lid moves those corners in the markup, so a blink nods the head without it.
         None: every point weighs 1.
+    predict_motion : float
+        A tracked frame's fit starts from the last pose moved on by the motion between the
+        last two tracked frames (in-plane rotation, position and scale, in proportion to the
+        timestamps' gaps, at most twice the last gap's), times this; 0 starts from the last
+        pose. Only a frame right after two accepted frames is predicted. On synthetic video
+        of held-out people moving smoothly the landmarks' error after removing each point's
+        constant offset falls by half (the fit no longer lags the motion; BENCHMARKS.md,
+        issue 10 session 12).
+    detect_cascade : bool
+        Fit detection starts with the model's detection cascade first (``ActiveModel.
+        detect_stages``, trained from detection starts alone) when it has one. Its main
+        cascade is trained from tracking starts alone since session 12 (BENCHMARKS.md, issue
+        10): the real clips track 6-9 % closer to the peers, the held-out stills 1.4-1.9 %
+        better.
     decouple_pitch : bool
         Report the pitch less what the model's expression renders say the fit reads into it
         from the action units' change off the person's neutral face (``model.pitch_au``,
@@ -165,6 +181,8 @@ class TrackerOptions:
     rigid_zero: str = "shape"
     rigid_depth: float = RIGID_DEPTH_SCALE
     rigid_blink_fade: tuple[float, float] | None = (0.2, 0.5)
+    predict_motion: float = 1.0
+    detect_cascade: bool = True
     decouple_pitch: bool = False
 
     def __post_init__(self) -> None:
@@ -180,6 +198,8 @@ class TrackerOptions:
             raise ValueError(f"max_detect_side must be >= 48, got {self.max_detect_side}")
         if self.extra_iterations < 0:
             raise ValueError(f"extra_iterations must be >= 0, got {self.extra_iterations}")
+        if not self.predict_motion >= 0:
+            raise ValueError(f"predict_motion must be >= 0, got {self.predict_motion}")
         if self.rigid_zero not in ("shape", "cascade"):
             raise ValueError(f"rigid_zero must be 'shape' or 'cascade', got {self.rigid_zero!r}")
         if not 0.5 <= self.rigid_depth <= 2.0:
@@ -278,6 +298,7 @@ class Tracker:
     _theta: NDArray[np.float64] | None = field(default=None, init=False, repr=False)
     _last_ts: int | None = field(default=None, init=False, repr=False)
     _bad: int = field(default=0, init=False, repr=False)
+    _motion: list = field(default_factory=list, init=False, repr=False)
     _recovering: int = field(default=0, init=False, repr=False)
     _su_samples: list = field(default_factory=list, init=False, repr=False)
     _su: NDArray[np.float64] | None = field(default=None, init=False, repr=False)
@@ -393,6 +414,7 @@ class Tracker:
         """Forget the face and the timestamps (the calibration is kept)."""
         self._theta = None
         self._last_ts = None
+        self._motion = []
         reset = getattr(getattr(self.finder, "__self__", None), "reset", None)
         if reset is not None:
             reset()
@@ -470,7 +492,7 @@ class Tracker:
             raise ValueError(
                 f"timestamp_ms must increase: got {ts} after {self._last_ts}"
             )
-        self._last_ts = ts
+        ts_before, self._last_ts = self._last_ts, ts
         t0 = time.perf_counter()
         thr = self.error_threshold
         n_iters = 0
@@ -486,7 +508,8 @@ class Tracker:
                 self._status = status
                 return TrackResult(status, ts, ms=(time.perf_counter() - t0) * 1e3)
         else:
-            th, err, n_iters, lms = self._fit(image, self._start(self._theta), scale=sc)
+            th, err, n_iters, lms = self._fit(image, self._start(self._predicted(ts, ts_before)),
+                                              scale=sc)
             ok = err <= thr and self._plausible(th, shape)
             if ok:
                 self._bad = 0
@@ -495,6 +518,7 @@ class Tracker:
                 status = TrackStatus.TRACKING
             else:
                 self._bad += 1
+                self._motion = []  # no motion through a frame that did not fit
                 status = TrackStatus.TRACKING if self._bad < self.options.max_bad_frames \
                     else TrackStatus.RECOVERING
                 if status is TrackStatus.RECOVERING:
@@ -560,10 +584,7 @@ class Tracker:
         stages = self._stages
         th, phi, frame = run_cascade(image, m.lgeom, m.spec, stages, theta0,
                                      fixed_su=fixed, return_frame=True, image_scale=scale)
-        th[AU] = np.clip(th[AU], m.au_lo if m.au_min is None else m.au_min,
-                         m.au_hi if m.au_max is None else m.au_max)
-        lim = 3.0 * m.su_sd
-        th[SU] = np.clip(th[SU], m.su_mean - lim, m.su_mean + lim)
+        self._clip_units(th)
         head = m.heads.get("ibug68")
         if m.refiner is None or head is None:
             return th, m.quality.predict(phi), len(stages), None
@@ -584,9 +605,27 @@ class Tracker:
             return lms
         return fine_pass(m.fine, m.fine_spec, m.fine_points, image, scale, th, lms)[0]
 
+    def _clip_units(self, th: NDArray[np.float64]) -> None:
+        """A fit's units, in place, to the training fits' range (shape units to 3 sd)."""
+        m = self.model
+        th[AU] = np.clip(th[AU], m.au_lo if m.au_min is None else m.au_min,
+                         m.au_hi if m.au_max is None else m.au_max)
+        lim = 3.0 * m.su_sd
+        th[SU] = np.clip(th[SU], m.su_mean - lim, m.su_mean + lim)
+
     def _fit_from(self, image, theta0) -> Candidate:
+        passes = self.options.refine_passes
+        m = self.model
+        if (self.options.detect_cascade and m.detect_stages is not None
+                and self.options.mode != "paper"):
+            # the detection cascade's pass, then the main cascade's from it
+            stages = m.iterated_stages(self.options.extra_iterations, detect=True)
+            th0 = run_cascade(image, m.lgeom, m.spec, stages, theta0,
+                              fixed_su=self._su is not None)[0]
+            self._clip_units(th0)
+            theta0, passes = self._start(th0), max(1, passes) - 1
         th, err, _, lms = self._fit(image, theta0, fine=False)
-        for _ in range(self.options.refine_passes):
+        for _ in range(passes):
             th2, err2, _, lms2 = self._fit(image, self._start(th), fine=False)
             if err2 <= err or not np.isfinite(err):
                 th, err, lms = th2, err2, lms2
@@ -659,9 +698,25 @@ class Tracker:
         """A fit good enough to calibrate on (shape units, the rigid pitch's zero)."""
         return err <= 0.8 * self.error_threshold
 
+    def _predicted(self, ts: int, ts_before: int | None) -> NDArray[np.float64]:
+        """The last pose moved on by the last frame-to-frame motion (``predict_motion``)."""
+        th = self._theta
+        assert th is not None
+        k, h = self.options.predict_motion, self._motion
+        if not k or len(h) < 2 or h[-1][1] is not th or h[-1][0] != ts_before:
+            return th
+        (t1, a), (t2, b) = h
+        f = k * min(2.0, (ts - t2) / (t2 - t1))
+        out = th.copy()
+        out[2:5] = b[2:5] + f * (b[2:5] - a[2:5])
+        out[5] = b[5] * (b[5] / a[5]) ** f
+        return out
+
     def _accept(self, th: NDArray[np.float64], err: float,
                 lms: NDArray[np.float64] | None = None) -> None:
         self._theta = th
+        # the motion model's last two accepted frames (the frame's timestamp is _last_ts)
+        self._motion = [*self._motion[-1:], (self._last_ts, th)]
         self._last_err = err
         self._lms = lms
         n_cal = self.options.calibration_frames

@@ -74,6 +74,64 @@ def test_iterating_the_last_stage_descends_further(model, lfpw_test_faces):
     assert np.mean(errs[2]) < np.mean(errs[0]), {k: np.mean(v) for k, v in errs.items()}
 
 
+def test_tracking_starts_spread_by_the_option_detection_starts_do_not(model):
+    """``perturb_start(spread=k)``: the same draws, the tracking motion k times as far; a
+    detection start ignores it."""
+    th = model.pose_from_box(320.0, 240.0, 120.0)
+    th[:3] = [0.1, -0.2, 0.05]
+    for track in (True, False):
+        a = perturb_start(th, model.su_mean, np.random.default_rng(3), track=track,
+                          calibrated=False)
+        b = perturb_start(th, model.su_mean, np.random.default_rng(3), track=track,
+                          calibrated=False, spread=1.5)
+        k = 1.5 if track else 1.0
+        np.testing.assert_allclose(b[:5] - th[:5], k * (a[:5] - th[:5]), atol=1e-12)
+        np.testing.assert_allclose(np.log(b[5] / th[5]), k * np.log(a[5] / th[5]))
+
+
+def test_the_detection_cascade_is_stored_and_older_models_have_none(model, tmp_path):
+    """The model has two cascades: the main one trained from tracking starts, the detection
+    one from detection starts, its first two stages' cells two cells apart. Both are saved;
+    a model without a detection cascade (format 4) saves and loads as one."""
+    from dataclasses import replace
+
+    from service.core.model import load_model, save_model
+
+    assert model.detect_stages is not None and len(model.detect_stages) == 4
+    assert [st.dilation for st in model.detect_stages] == [2, 2, 1, 1]
+    assert [st.dilation for st in model.stages] == [1, 1, 1, 1]
+    rep = model.info["detect_sdm_report"]
+    assert rep[-1]["val_error_after"] < 0.5 * rep[0]["val_error_before"]
+    save_model(model, tmp_path / "m.npz")
+    again = load_model(tmp_path / "m.npz", with_skin=False)
+    for a, b in zip(again.detect_stages, model.detect_stages, strict=True):
+        np.testing.assert_array_equal(a.weights, b.weights)
+        assert (a.alpha, a.dilation) == (b.alpha, b.dilation)
+    d = model.iterated_stages(2, detect=True)
+    assert d[:4] == model.detect_stages and d[-1] is d[-2] is model.detect_stages[-1]
+    save_model(replace(model, detect_stages=None), tmp_path / "one.npz")
+    one = load_model(tmp_path / "one.npz", with_skin=False)
+    assert one.detect_stages is None
+    with pytest.raises(ValueError, match="no detection cascade"):
+        one.iterated_stages(0, detect=True)
+
+
+def test_detections_fit_better_with_the_detection_cascade_first(model, lfpw_test_faces):
+    """On people no model saw, from the Haar box, a detection's landmarks are nearer the
+    markup when the detection cascade makes the first pass than when the main cascade,
+    trained from tracking starts, fits the box alone."""
+    from service.core.tracker import TrackerOptions
+
+    errs: dict[bool, list] = {True: [], False: []}
+    for a, img, box in lfpw_test_faces:
+        for k, out in errs.items():
+            tr = Tracker(model, TrackerOptions(detect_cascade=k), finder=lambda im, ts, b=box: [b])
+            c = tr._best_detection(img, 0)
+            out.append(np.linalg.norm(c.landmarks - a.points, axis=1).mean() / a.iod)
+    assert len(errs[True]) >= 30
+    assert np.mean(errs[True]) < np.mean(errs[False]), {k: np.mean(v) for k, v in errs.items()}
+
+
 def test_paper_search_reduces_a_known_pose_perturbation(model, rendered, geom):
     aam = model.paper["rgb"]
     th_true = rendered.theta.copy()
@@ -121,6 +179,61 @@ def test_tracker_tracks_a_synthetic_sequence(model, data_dir, geom):
         iod = np.linalg.norm(fr.points[21] - fr.points[13])
         errs.append(np.linalg.norm(r.points[v] - tt, axis=1).mean() / iod)
     assert np.mean(errs) < 0.08
+
+
+def test_motion_prediction_moves_the_start_on_by_the_last_motion(model):
+    """A tracked frame starts from the last pose plus the last two accepted frames' motion
+    (rotation in the image, position, scale), in proportion to the timestamps, at most twice
+    the last gap; without two accepted frames just before it, from the last pose."""
+    from service.core.tracker import TrackerOptions
+
+    tr = Tracker(model)
+    a = model.pose_from_box(300.0, 200.0, 100.0)
+    b = a.copy()
+    b[2:5] += [0.02, 4.0, -2.0]
+    b[5] *= 1.1
+    tr._last_ts = 0
+    tr._accept(a, 0.01)
+    tr._last_ts = 40
+    tr._accept(b, 0.01)
+    p = tr._predicted(80, 40)
+    np.testing.assert_allclose(p[2:5], b[2:5] + (b[2:5] - a[2:5]))
+    assert p[5] == pytest.approx(b[5] * 1.1)
+    np.testing.assert_array_equal(np.delete(p, [2, 3, 4, 5]), np.delete(b, [2, 3, 4, 5]))
+    np.testing.assert_allclose(tr._predicted(60, 40)[3], b[3] + 0.5 * 4.0)  # half the gap
+    np.testing.assert_allclose(tr._predicted(400, 40)[3], b[3] + 2 * 4.0)  # at most twice
+    assert tr._predicted(120, 80) is b  # the frame before was not accepted
+    off = Tracker(model, TrackerOptions(predict_motion=0))
+    off._motion, off._theta = list(tr._motion), b
+    assert off._predicted(80, 40) is b
+    with pytest.raises(ValueError, match="predict_motion"):
+        TrackerOptions(predict_motion=-1)
+
+
+def test_motion_prediction_takes_the_lag_out_of_a_moving_face(model, data_dir, geom):
+    """On a face moving smoothly (a still shifted, turned and scaled frame by frame), the
+    landmarks' error about their own mean over the sequence is lower when each frame starts
+    from the predicted pose than from the last one: without it the fit lags the motion."""
+    from service.core.tracker import TrackerOptions
+
+    ann = next(a for a in iter_dataset(data_dir) if a.image_path.name == "39-1m.jpg")
+    t, v, w = markup_targets(ann)
+    fit = fit_landmarks(geom, t, v, w, ann.iod)
+    img = cv2.imread(str(ann.image_path))
+    frames = list(synthetic_sequence(img, ann.points, fit.theta, np.random.default_rng(4),
+                                     n_frames=60, max_shift=0.25, max_rot_deg=20.0))
+    wobble = {}
+    for k in (0.0, 1.0):
+        tr = Tracker(model, TrackerOptions(predict_motion=k))
+        res = []
+        for fr in frames:
+            r = tr.track(fr.image, fr.timestamp_ms)
+            assert r.status is TrackStatus.TRACKING
+            iod = np.linalg.norm(fr.points[21] - fr.points[13])
+            res.append((r.points[v] - ann.markup.mix @ fr.points) / iod)
+        res = np.array(res)
+        wobble[k] = float(np.linalg.norm(res - res.mean(0), axis=2).mean())
+    assert wobble[1.0] < 0.85 * wobble[0.0], wobble
 
 
 def test_models_are_shared_read_only(model):
