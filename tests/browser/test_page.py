@@ -58,18 +58,28 @@ def check_animated_face(imgs: list[np.ndarray]) -> None:
 
 MOUTH_JS = """(() => [facetrack.far.lastFaps["3"] || 0, facetrack.far.mouth,
                       document.getElementById("far").toDataURL("image/png")])()"""
+JAW_JS = """(() => facetrack.far.lastFaps["3"] || 0)()"""
 
 
 def check_mouth_opens(page, duration_s: float = 18.0) -> None:
     """Over one loop of the clip the far end's mouth opens: background shows between the lips.
 
     The jaw FAP, the outer lip contour's box (feature points 8.1-8.4) and the canvas pixels
-    are read in one evaluation, so they belong to the same drawn frame.
+    are read in one evaluation, so they belong to the same drawn frame. The jaw FAP alone is
+    polled every 50 ms, and the canvas is read only when it is below or above every value
+    so far: reading the canvas takes long on a loaded machine, and a clip's widest opening
+    lasts well under a second, so a canvas read on every poll could miss it.
     """
     samples = []
+    lo, hi = float("inf"), float("-inf")
     deadline = time.monotonic() + duration_s
     while time.monotonic() < deadline:
+        jaw0 = page.evaluate(JAW_JS)
+        if lo <= jaw0 <= hi:
+            time.sleep(0.05)
+            continue
         jaw, box, url = page.evaluate(MOUTH_JS)
+        lo, hi = min(lo, jaw), max(hi, jaw)
         img = cv2.imdecode(np.frombuffer(base64.b64decode(url.split(",", 1)[1]), np.uint8),
                            cv2.IMREAD_COLOR)
         x0, y0, x1, y1 = (int(round(v)) for v in box)
@@ -77,7 +87,7 @@ def check_mouth_opens(page, duration_s: float = 18.0) -> None:
         # the canvas background (#181818) shows through an open mouth
         dark = int((np.abs(mouth - BG).max(axis=2) < 12).sum()) if mouth.size else 0
         samples.append((jaw, dark, img, y1 - y0, (x0, y0, x1, y1)))
-        time.sleep(0.15)
+    assert samples, "the far end drew nothing"
     samples.sort(key=lambda t: t[0])
     closed, opened = samples[0], samples[-1]
     SHOTS.mkdir(parents=True, exist_ok=True)
