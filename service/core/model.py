@@ -411,10 +411,10 @@ def build_model(
     t1 = time.perf_counter()
     landmarks = _landmark_vertices()
     samples: dict = {}
+    thetas, persons = [c.theta for c in crops], [c.person for c in crops]  # both cascades'
     stages, report, (x_final, err_final) = train_cascade(
-        greys, [c.theta for c in crops], [c.person for c in crops], geom, options.spec,
-        landmarks, su_mean, options.sdm, rng, eval_vertices=IBUG68.vertices, progress=say,
-        samples_out=samples,
+        greys, thetas, persons, geom, options.spec, landmarks, su_mean, options.sdm, rng,
+        eval_vertices=IBUG68.vertices, progress=say, samples_out=samples,
     )
     t_sdm = time.perf_counter() - t1
     refiner, refine_report = None, None
@@ -449,9 +449,9 @@ def build_model(
         # its own generator: the main cascade, refinements and quality are the same with
         # or without it
         detect_stages, detect_report, _ = train_cascade(
-            greys, [c.theta for c in crops], [c.person for c in crops], geom, options.spec,
-            landmarks, su_mean, options.detect_sdm, np.random.default_rng([options.seed, 1]),
-            eval_vertices=IBUG68.vertices, progress=say)
+            greys, thetas, persons, geom, options.spec, landmarks, su_mean, options.detect_sdm,
+            np.random.default_rng([options.seed, 1]), eval_vertices=IBUG68.vertices,
+            progress=say)
         t_sdm += time.perf_counter() - t3
     paper = None
     t_paper = 0.0
