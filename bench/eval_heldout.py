@@ -440,6 +440,12 @@ def extra_iterations(flags: set[str]) -> int:
     return iters[0] if iters else TrackerOptions().extra_iterations
 
 
+def track_iterations(flags: set[str]) -> int:
+    """The ``titerK`` flag's K (``TrackerOptions.track_iterations``), else the default's."""
+    iters = [int(f[5:]) for f in flags if f.startswith("titer") and f[5:].isdigit()]
+    return iters[0] if iters else TrackerOptions().track_iterations
+
+
 def predict_motion(flags: set[str]) -> float:
     """``nopredict`` (0) or ``predictNN`` (NN / 100): ``TrackerOptions.predict_motion``, else
     the default's."""
@@ -456,7 +462,8 @@ def parse_models(specs: list[str]) -> dict:
     without the fine refinement, nocal never calibrates the person's shape units (they are
     fitted afresh on every frame), cascade reports the cascade's own pitch
     (``TrackerOptions(rigid_pitch=False)``), iterK iterates the cascade's last stage K more
-    times (``TrackerOptions(extra_iterations=K)``; the default's is 2), nopredict starts each
+    times in a detection's fits (``TrackerOptions(extra_iterations=K)``; the default's is 2),
+    titerK in a tracked frame's (``track_iterations=K``; the default's is 0), nopredict starts each
     tracked frame from the last pose (``predict_motion=0``; predictNN: NN / 100), nodetect
     fits detections with the main cascade alone (``detect_cascade=False``).
     """
@@ -467,6 +474,7 @@ def parse_models(specs: list[str]) -> dict:
         flags = set(flag.split(",")) if flag else set()
         models[name] = (load_model(Path(path), accept_older=True),
                         TrackerOptions(extra_iterations=extra_iterations(flags),
+                                       track_iterations=track_iterations(flags),
                                        refine_landmarks="norefine" not in flags,
                                        fine_landmarks="nofine" not in flags,
                                        rigid_pitch="cascade" not in flags,

@@ -321,6 +321,7 @@ def main(argv=None) -> int:
         parse_or_print,
         predict_motion,
         save_run,
+        track_iterations,
     )
 
     ap = bench_parser("pose.json")  # --models flags: see below
@@ -343,7 +344,8 @@ def main(argv=None) -> int:
         # rigid / cascade: the same model reporting the rigid points' pitch (the default,
         # TrackerOptions.rigid_pitch) / the cascade's own; decouple: less its learnt
         # pitch/expression coupling (TrackerOptions.decouple_pitch); iterK: the cascade's last
-        # stage K more times (TrackerOptions.extra_iterations); s8zero: the rigid pitch's zero
+        # stage K more times in a detection (TrackerOptions.extra_iterations), titerK in a
+        # tracked frame (track_iterations); s8zero: the rigid pitch's zero
         # from the cascade's (TrackerOptions.rigid_zero="cascade", session 8's); noblink: the
         # outer eye corners weigh 1 whatever the lids do (TrackerOptions.rigid_blink_fade=None);
         # depth1: CANDIDE-3's own depth in the rigid fit (TrackerOptions.rigid_depth=1.0);
@@ -359,7 +361,8 @@ def main(argv=None) -> int:
                                           rigid_depth=1.0 if "depth1" in flags
                                           else TrackerOptions().rigid_depth,
                                           predict_motion=predict_motion(flags),
-                                          extra_iterations=extra_iterations(flags)))
+                                          extra_iterations=extra_iterations(flags),
+                                          track_iterations=track_iterations(flags)))
     res: dict = {"command": " ".join(sys.argv)}
     sections = set(args.sections.split(","))
     if "synth" in sections:

@@ -203,7 +203,8 @@ class TrackingSession:
         t = s._tracker
         grey = np.full((480, 640), 127, np.uint8)
         theta = t._start(model.pose_from_box(320.0, 240.0, 200.0, 0.0))
-        fit = t._fit(grey, theta)  # (theta, error, iterations, ...)
+        t._fit(grey, theta)  # a detection's cascade
+        fit = t._fit(grey, theta, stages=t._track_stages)  # a tracked frame's: (theta, error, ...)
         s._map_faps(t._result(TrackStatus.TRACKING, 0, fit[0], fit[1], fit[2], 0.0))
         s._encoder.encode_frame({})
         t.detect(np.full((480, 640, 3), 127, np.uint8))  # the face finder (cascade, skin)

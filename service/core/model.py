@@ -225,12 +225,18 @@ class BuildOptions:
     n_workers: int = 2
     #: the main cascade; its starts are all "tracking" ones since session 12 (format 5): a
     #: cascade trained on the previous frame's pose alone tracks the real clips 6-9 % closer
-    #: to the peers than one trained on both kinds of start (BENCHMARKS.md, issue 10)
-    sdm: SdmOptions = SdmOptions(track_fraction=1.0)
+    #: to the peers than one trained on both kinds of start (BENCHMARKS.md, issue 10). Three
+    #: stages since session 13: from such starts a fourth learnt nothing (its ridge strength
+    #: the grid's largest, its validation error unchanged), and a frame costs a stage less
+    sdm: SdmOptions = SdmOptions(track_fraction=1.0, n_stages=3)
     #: the detection cascade (``ActiveModel.detect_stages``; None: none, the main cascade is
     #: then trained as ``sdm`` says and fits detections alone): detection starts only, its
     #: first two stages' descriptor cells two cells apart (they reach twice as far)
     detect_sdm: SdmOptions | None = SdmOptions(track_fraction=0.0, stage_dilations=(2, 2))
+    #: the fit-quality estimate also learns from this many fits of the detection path (a
+    #: detection start through the detection cascade, then the main one): the main cascade's
+    #: own samples all start near the truth, so alone they teach it too narrow a range
+    quality_detect_fits: int = 3000
     spec: FrameSpec = FrameSpec()
     paper: bool = True
     person_filter: Callable[[str], bool] | None = None  # keep only these persons (CV folds)
@@ -412,11 +418,19 @@ def build_model(
     landmarks = _landmark_vertices()
     samples: dict = {}
     thetas, persons = [c.theta for c in crops], [c.person for c in crops]  # both cascades'
+    detect_stages, detect_report = None, None
+    if options.detect_sdm is not None:
+        # first, and with its own generator: the main cascade and the refinements are the
+        # same with or without it, and its training memory is freed before theirs
+        detect_stages, detect_report, _ = train_cascade(
+            greys, thetas, persons, geom, options.spec, landmarks, su_mean, options.detect_sdm,
+            np.random.default_rng([options.seed, 1]), eval_vertices=IBUG68.vertices,
+            progress=say)
     stages, report, (x_final, err_final) = train_cascade(
         greys, thetas, persons, geom, options.spec, landmarks, su_mean, options.sdm, rng,
         eval_vertices=IBUG68.vertices, progress=say, samples_out=samples,
     )
-    t_sdm = time.perf_counter() - t1
+    t_sdm = time.perf_counter() - t1  # both cascades
     refiner, refine_report = None, None
     fine, fine_report = None, None
     head = heads.get("ibug68")
@@ -436,23 +450,16 @@ def build_model(
                 f"{_banks_note(fine_report)} (its frame's pixels)")
         quality, threshold, q_report = _train_quality_markup(
             greys, crops, geom, options.spec, landmarks, stages, x_final, samples, pos, su_mean,
-            rng, head, refiner)
+            rng, head, refiner, detect_stages, np.random.default_rng([options.seed, 2]),
+            options.quality_detect_fits)
     else:
         quality, threshold = _train_quality(greys, crops, geom, options.spec, landmarks,
                                             stages, x_final, err_final, su_mean, rng)
         q_report = None
     del samples
-    say(f"fit-quality threshold: {threshold:.3f}")
-    detect_stages, detect_report = None, None
-    if options.detect_sdm is not None:
-        t3 = time.perf_counter()
-        # its own generator: the main cascade, refinements and quality are the same with
-        # or without it
-        detect_stages, detect_report, _ = train_cascade(
-            greys, thetas, persons, geom, options.spec, landmarks, su_mean, options.detect_sdm,
-            np.random.default_rng([options.seed, 1]), eval_vertices=IBUG68.vertices,
-            progress=say)
-        t_sdm += time.perf_counter() - t3
+    say(f"fit-quality threshold: {threshold:.3f}" + ("" if q_report is None else ", val Spearman "
+        + ", ".join(f"{k.removeprefix('val_spearman_converged').strip('_') or 'all'} {v:.2f}"
+                    for k, v in q_report.items() if k.startswith("val_spearman"))))
     paper = None
     t_paper = 0.0
     if options.paper:
@@ -570,6 +577,8 @@ def _count_sources(adaptations: list[Adaptation]) -> dict[str, int]:
 
 #: Training samples (cascade starts of iBUG-68 crops) the refinement and quality models use.
 _REFINE_SAMPLES = 14000
+#: ridge strengths the fit-quality estimate chooses from (by its validation rank correlation)
+_QUALITY_ALPHAS = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)
 
 
 def _readout(head, geom, theta, frame, spec, refiner=None):
@@ -644,14 +653,19 @@ def _markup_error(points, crop) -> float:
 
 
 def _train_quality_markup(greys, crops, geom, spec, landmarks, stages, x_final, samples, pos,
-                          su_mean, rng, head, refiner):
+                          su_mean, rng, head, refiner, detect_stages=None, det_rng=None,
+                          n_detect=0):
     """Regress log(68-point markup error) from the last stage's features and corrections.
 
-    Inputs: the last stage's features and the refinement's correction lengths; far-off
-    starts (run through the cascade) are the negatives. The ridge strength maximises the
-    rank correlation with the true error on the converged
-    fits (< 0.1) of the validation people.
+    Inputs: the last stage's features and the refinement's correction lengths. The rows:
+    the main cascade's own training fits (tracking starts), ``n_detect`` fits of the
+    detection path (a detection start through ``detect_stages``, then the main cascade from
+    its pose with the units at zero, as ``Tracker._fit_from`` does), and far-off starts run
+    through the cascade as the negatives. The ridge strength maximises the rank correlation
+    with the true error on the converged fits (< 0.1) of the validation people, tracking and
+    detection ones alike.
     """
+    from .face import AU
     from .sdm import run_cascade
 
     n_pts = refiner.weights.shape[0]
@@ -663,10 +677,25 @@ def _train_quality_markup(greys, crops, geom, spec, landmarks, stages, x_final, 
         rows.append(np.concatenate([x_final[j], lengths]))
         ys.append(_markup_error(p, c))
         val.append(bool(samples["is_val"][j]))
-    n_pos = len(rows)
     lgeom = geom.subset(landmarks)
     ib = [i for i, c in enumerate(crops) if c.points is not None]
     val_persons = {crops[samples["img"][j]].person for j in pos if samples["is_val"][j]}
+    n_track = len(rows)
+    if detect_stages is not None and n_detect > 0:
+        assert det_rng is not None
+        for i in det_rng.choice(ib, size=min(len(ib), n_detect), replace=False):
+            th = perturb_start(crops[i].theta, su_mean, det_rng, track=False,
+                               calibrated=bool(det_rng.random() < 0.5))
+            su0, fixed = th[SU].copy(), not np.array_equal(th[SU], su_mean)
+            th = run_cascade(greys[i], lgeom, spec, detect_stages, th, fixed_su=fixed)[0]
+            th[SU], th[AU] = su0, 0.0  # Tracker._start
+            th_end, phi, frame = run_cascade(greys[i], lgeom, spec, stages, th, fixed_su=fixed,
+                                             return_frame=True)
+            p, lengths = _readout(head, geom, th_end, frame, spec, refiner)
+            rows.append(np.concatenate([phi, lengths]))
+            ys.append(_markup_error(p, crops[i]))
+            val.append(crops[i].person in val_persons)
+    n_pos = len(rows)
     for i in rng.choice(ib, size=min(len(ib), 1500), replace=False):
         th = perturb_start(crops[i].theta, su_mean, rng, track=False, calibrated=False)
         ang = rng.uniform(0, 2 * np.pi)
@@ -691,7 +720,7 @@ def _train_quality_markup(greys, crops, geom, spec, landmarks, stages, x_final, 
     conv_val = val & (err < 0.1)
     conv_val[n_pos:] = False
     best = None
-    for alpha in (0.3, 1.0, 3.0, 10.0, 30.0):
+    for alpha in _QUALITY_ALPHAS:
         mu, w, b = solver.solve(alpha)
         pred = (x[conv_val] - mu) @ w[:, 0] + b[0]
         rho = float(spearmanr(pred, err[conv_val]).statistic)
@@ -706,7 +735,15 @@ def _train_quality_markup(greys, crops, geom, spec, landmarks, stages, x_final, 
     good = err[:n_pos] < 0.08
     thr = float(np.percentile(pred[good], 99)) if good.any() else 0.15
     report = {"alpha": best[1], "val_spearman_converged": best[0], "n_pos": n_pos,
+              "n_detect": n_pos - n_track,
               "n_neg": len(rows) - n_pos, "train_error_median": float(np.median(err[:n_pos]))}
+    for name, part in (("track", slice(0, n_track)), ("detect", slice(n_track, n_pos))):
+        sel = conv_val.copy()
+        sel[:part.start] = False
+        sel[part.stop:] = False
+        if sel.sum() > 2:  # each kind of fit's own validation rank correlation
+            report[f"val_spearman_converged_{name}"] = float(spearmanr(
+                (x[sel] - mu) @ w[:, 0], err[sel]).statistic)
     return q, thr, report
 
 

@@ -73,14 +73,23 @@ class TrackerOptions:
         (``detect_cascade``) that cascade makes the first pass and the main one this many
         (at least one) from its result.
     extra_iterations : int
-        The cascade's last stage applied this many more times to its own output, on the same
-        face frame, in every fit. Trained stages after the fourth learn nothing (their
-        training residuals are those of faces the cascade was trained on), while iterating
-        the last map keeps descending on people it never saw. Two more (the default, session
-        9, BENCHMARKS.md issue 10): synthetic video of held-out people 0.0413 -> 0.0403 mean
-        error, 0.0062 -> 0.0052 offset-free; held-out stills 0.0488 -> 0.0484 (with the
-        action units' wider clip); real clips' motion closer to MediaPipe's and dlib's on 4 of
-        5. Each costs one stage's descriptors and update on the frame already made.
+        In a detection's fits (both cascades), the last stage applied this many more times to
+        its own output, on the same face frame. Trained stages after the fourth learn nothing
+        (their training residuals are those of faces the cascade was trained on), while
+        iterating the last map keeps descending on people it never saw. Two more (the
+        default, session 9, BENCHMARKS.md issue 10): synthetic video of held-out people
+        0.0413 -> 0.0403 mean error, 0.0062 -> 0.0052 offset-free; held-out stills 0.0488 ->
+        0.0484 (with the action units' wider clip). Each costs one stage's descriptors and
+        update on the frame already made. Without them (session 13's three-stage model) the
+        held-out stills are 0.0478 against 0.0475, 3.9 % failed against 3.2 %.
+    track_iterations : int
+        The same for a tracked frame's fit (the main cascade from the predicted pose). 0 by
+        default since session 13: the main cascade trained from tracking starts alone has
+        three stages, the third learning little, and iterating it changes nothing measurable
+        (the five real clips' error against the peers 0.0136 with 0, 1 or 2; synthetic video
+        0.0407 / 0.0406 / 0.0406, offset-free 0.0038 for all), while each costs a stage of
+        the frame's work (tracking 0.52 of the JPEG decode against 0.59 with two; session 9's
+        model needed them).
     detector : str
         ``"combined"`` (skin colour + Haar cascade + motion, ``detect.FaceFinder``) or
         ``"cascade"`` (Haar cascade only).
@@ -169,6 +178,7 @@ class TrackerOptions:
     max_candidates: int = 3
     refine_passes: int = 1
     extra_iterations: int = 2
+    track_iterations: int = 0
     min_scale_px: float = 8.0
     detector: str = "combined"
     start_scales: tuple[float, ...] = (0.85, 1.0, 1.18)
@@ -198,6 +208,8 @@ class TrackerOptions:
             raise ValueError(f"max_detect_side must be >= 48, got {self.max_detect_side}")
         if self.extra_iterations < 0:
             raise ValueError(f"extra_iterations must be >= 0, got {self.extra_iterations}")
+        if self.track_iterations < 0:
+            raise ValueError(f"track_iterations must be >= 0, got {self.track_iterations}")
         if not self.predict_motion >= 0:
             raise ValueError(f"predict_motion must be >= 0, got {self.predict_motion}")
         if self.rigid_zero not in ("shape", "cascade"):
@@ -337,8 +349,15 @@ class Tracker:
 
     @property
     def _stages(self) -> tuple:
-        """The cascade as fitted: the model's stages, its last ``extra_iterations`` more times."""
+        """The main cascade as a detection fits it: its last stage ``extra_iterations`` more
+        times."""
         return self.model.iterated_stages(self.options.extra_iterations)
+
+    @property
+    def _track_stages(self) -> tuple:
+        """The main cascade as a tracked frame fits it: its last stage ``track_iterations``
+        more times."""
+        return self.model.iterated_stages(self.options.track_iterations)
 
     # -- public API ------------------------------------------------------------------------
 
@@ -509,7 +528,7 @@ class Tracker:
                 return TrackResult(status, ts, ms=(time.perf_counter() - t0) * 1e3)
         else:
             th, err, n_iters, lms = self._fit(image, self._start(self._predicted(ts, ts_before)),
-                                              scale=sc)
+                                              scale=sc, stages=self._track_stages)
             ok = err <= thr and self._plausible(th, shape)
             if ok:
                 self._bad = 0
@@ -564,12 +583,13 @@ class Tracker:
         return th
 
     def _fit(self, image: NDArray[np.uint8], theta0: NDArray[np.float64], scale: int = 1,
-             fine: bool = True
+             fine: bool = True, stages: tuple | None = None
              ) -> tuple[NDArray[np.float64], float, int, NDArray[np.float64] | None]:
         """Parameters, predicted error, iterations and (refined) iBUG-68 read-out or None.
 
         ``fine``: the read-out gets the model's fine refinement too (:meth:`_fine`); a
         detection fits many candidates without it and refines only the one it keeps.
+        ``stages``: the cascade to run (a detection's, :attr:`_stages`, by default).
         """
         m = self.model
         if self.options.mode == "paper":
@@ -581,7 +601,7 @@ class Tracker:
             res = search(aam, image, m.geom, th0, au_lo=m.au_lo, au_hi=m.au_hi)
             return res.theta, res.error, res.n_iters, None
         fixed = self._su is not None
-        stages = self._stages
+        stages = self._stages if stages is None else stages
         th, phi, frame = run_cascade(image, m.lgeom, m.spec, stages, theta0,
                                      fixed_su=fixed, return_frame=True, image_scale=scale)
         self._clip_units(th)

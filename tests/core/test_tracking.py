@@ -49,10 +49,10 @@ def test_descent_recovers_known_perturbations(model, rendered, geom):
 
 
 def test_iterating_the_last_stage_descends_further(model, lfpw_test_faces):
-    """The tracker's cascade is the model's with its last stage applied ``extra_iterations``
-    more times, on the same frame; the same tuple (and compiled weights) serves every fit.
-    On people no model saw, the mesh's read-out of the markup ends nearer the annotation
-    after the two extra iterations than after the four stages alone."""
+    """A detection's main cascade is the model's with its last stage applied
+    ``extra_iterations`` more times, on the same frame; the same tuple (and compiled weights)
+    serves every fit. On people no model saw, the mesh's read-out of the markup ends nearer
+    the annotation after the two extra iterations than after the stages alone."""
     from service.core.tracker import TrackerOptions
 
     assert Tracker(model, TrackerOptions(extra_iterations=0))._stages == model.stages
@@ -74,6 +74,30 @@ def test_iterating_the_last_stage_descends_further(model, lfpw_test_faces):
     assert np.mean(errs[2]) < np.mean(errs[0]), {k: np.mean(v) for k, v in errs.items()}
 
 
+def test_tracked_frames_iterate_the_last_stage_as_track_iterations_says(model, data_dir, geom):
+    """A tracked frame's fit runs the main cascade with its last stage ``track_iterations``
+    more times (none by default), whatever a detection's fits run; the result says how many
+    stages ran."""
+    from service.core.tracker import TrackerOptions
+
+    ann = next(a for a in iter_dataset(data_dir) if a.image_path.name == "39-1m.jpg")
+    t, v, w = markup_targets(ann)
+    fit = fit_landmarks(geom, t, v, w, ann.iod)
+    img = cv2.imread(str(ann.image_path))
+    frames = list(synthetic_sequence(img, ann.points, fit.theta, np.random.default_rng(2),
+                                     n_frames=4))
+    assert TrackerOptions().track_iterations == 0
+    assert Tracker(model)._track_stages == model.stages
+    for k in (0, 2):
+        tr = Tracker(model, TrackerOptions(track_iterations=k, extra_iterations=2))
+        res = [tr.track(fr.image, fr.timestamp_ms) for fr in frames]
+        assert all(r.status is TrackStatus.TRACKING for r in res)
+        assert res[0].n_iters == TrackerOptions().refine_passes + 1  # the detection
+        assert {r.n_iters for r in res[1:]} == {len(model.stages) + k}
+    with pytest.raises(ValueError, match="track_iterations"):
+        TrackerOptions(track_iterations=-1)
+
+
 def test_tracking_starts_spread_by_the_option_detection_starts_do_not(model):
     """``perturb_start(spread=k)``: the same draws, the tracking motion k times as far; a
     detection start ignores it."""
@@ -90,8 +114,9 @@ def test_tracking_starts_spread_by_the_option_detection_starts_do_not(model):
 
 
 def test_the_detection_cascade_is_stored_and_older_models_have_none(model, tmp_path):
-    """The model has two cascades: the main one trained from tracking starts, the detection
-    one from detection starts, its first two stages' cells two cells apart. Both are saved;
+    """The model has two cascades: the main one (three stages) trained from tracking starts,
+    the detection one (four) from detection starts, its first two stages' cells two cells
+    apart. Both are saved;
     a model without a detection cascade (format 4) saves and loads as one."""
     from dataclasses import replace
 
@@ -99,7 +124,7 @@ def test_the_detection_cascade_is_stored_and_older_models_have_none(model, tmp_p
 
     assert model.detect_stages is not None and len(model.detect_stages) == 4
     assert [st.dilation for st in model.detect_stages] == [2, 2, 1, 1]
-    assert [st.dilation for st in model.stages] == [1, 1, 1, 1]
+    assert [st.dilation for st in model.stages] == [1, 1, 1]  # three stages, session 13
     rep = model.info["detect_sdm_report"]
     assert rep[-1]["val_error_after"] < 0.5 * rep[0]["val_error_before"]
     save_model(model, tmp_path / "m.npz")

@@ -144,7 +144,8 @@ def test_model_refines_landmarks_and_estimates_their_error(model, lfpw_test_face
             lm = c.landmarks if c.landmarks is not None else model.heads["ibug68"].points(
                 model.geom, c.theta)
             out.append(np.linalg.norm(lm - a.points, axis=1).mean() / a.iod)
-        est.append(c.error)
+            if out is refined:  # the default tracker's estimate of its own fit
+                est.append(c.error)
     assert len(refined) >= 30
     assert np.mean(refined) < 0.97 * np.mean(plain)
     rank = np.corrcoef(np.argsort(np.argsort(est)), np.argsort(np.argsort(refined)))[0, 1]
