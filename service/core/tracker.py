@@ -349,14 +349,12 @@ class Tracker:
 
     @property
     def _stages(self) -> tuple:
-        """The main cascade as a detection fits it: its last stage ``extra_iterations`` more
-        times."""
+        """A detection's main cascade: its last stage ``extra_iterations`` more times."""
         return self.model.iterated_stages(self.options.extra_iterations)
 
     @property
     def _track_stages(self) -> tuple:
-        """The main cascade as a tracked frame fits it: its last stage ``track_iterations``
-        more times."""
+        """A tracked frame's cascade: its last stage ``track_iterations`` more times."""
         return self.model.iterated_stages(self.options.track_iterations)
 
     # -- public API ------------------------------------------------------------------------
