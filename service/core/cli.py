@@ -65,6 +65,12 @@ def _cmd_build(args: argparse.Namespace) -> int:
         "sdm_validation": [round(r["val_error_after"], 4) for r in info["sdm_report"]],
         "detect_sdm_validation": [round(r["val_error_after"], 4)
                                   for r in info.get("detect_sdm_report") or ()],
+        # the fit-quality estimate's rank correlation with the true error on the validation
+        # people's converged fits: all, tracking fits, detection-path fits
+        "quality_validation_spearman": {k.removeprefix("val_spearman_converged").strip("_")
+                                        or "all": round(v, 3)
+                                        for k, v in (info.get("quality_report") or {}).items()
+                                        if k.startswith("val_spearman")},
         "seconds": round(time.perf_counter() - t0, 1),
     }, indent=1))
     return 0
