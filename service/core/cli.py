@@ -47,7 +47,13 @@ def _progress(msg: str) -> None:
 
 
 def _cmd_build(args: argparse.Namespace) -> int:
-    from .model import BuildOptions, build_model, default_model_path, save_model
+    from .model import (
+        BuildOptions,
+        build_model,
+        default_model_path,
+        quality_spearmans,
+        save_model,
+    )
 
     out = args.out or default_model_path()
     t0 = time.perf_counter()
@@ -67,10 +73,8 @@ def _cmd_build(args: argparse.Namespace) -> int:
                                   for r in info.get("detect_sdm_report") or ()],
         # the fit-quality estimate's rank correlation with the true error on the validation
         # people's converged fits: all, tracking fits, detection-path fits
-        "quality_validation_spearman": {k.removeprefix("val_spearman_converged").strip("_")
-                                        or "all": round(v, 3)
-                                        for k, v in (info.get("quality_report") or {}).items()
-                                        if k.startswith("val_spearman")},
+        "quality_validation_spearman": {k: round(v, 3) for k, v in
+                                        quality_spearmans(info.get("quality_report")).items()},
         "seconds": round(time.perf_counter() - t0, 1),
     }, indent=1))
     return 0

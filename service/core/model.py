@@ -458,8 +458,7 @@ def build_model(
         q_report = None
     del samples
     say(f"fit-quality threshold: {threshold:.3f}" + ("" if q_report is None else ", val Spearman "
-        + ", ".join(f"{k.removeprefix('val_spearman_converged').strip('_') or 'all'} {v:.2f}"
-                    for k, v in q_report.items() if k.startswith("val_spearman"))))
+        + ", ".join(f"{k} {v:.2f}" for k, v in quality_spearmans(q_report).items())))
     paper = None
     t_paper = 0.0
     if options.paper:
@@ -652,6 +651,13 @@ def _markup_error(points, crop) -> float:
     return float(np.linalg.norm(points - crop.points, axis=1).mean() / crop.iod)
 
 
+def quality_spearmans(report: dict | None) -> dict[str, float]:
+    """The fit-quality report's validation rank correlations by kind of fit: all, track, detect."""
+    pre = "val_spearman_converged"
+    return {k.removeprefix(pre).strip("_") or "all": v for k, v in (report or {}).items()
+            if k.startswith(pre)}
+
+
 def _train_quality_markup(greys, crops, geom, spec, landmarks, stages, x_final, samples, pos,
                           su_mean, rng, head, refiner, detect_stages=None, det_rng=None,
                           n_detect=0):
@@ -684,9 +690,9 @@ def _train_quality_markup(greys, crops, geom, spec, landmarks, stages, x_final, 
     if detect_stages is not None and n_detect > 0:
         assert det_rng is not None
         for i in det_rng.choice(ib, size=min(len(ib), n_detect), replace=False):
-            th = perturb_start(crops[i].theta, su_mean, det_rng, track=False,
-                               calibrated=bool(det_rng.random() < 0.5))
-            su0, fixed = th[SU].copy(), not np.array_equal(th[SU], su_mean)
+            fixed = bool(det_rng.random() < 0.5)  # the person's shape units, fixed
+            th = perturb_start(crops[i].theta, su_mean, det_rng, track=False, calibrated=fixed)
+            su0 = th[SU].copy()
             th = run_cascade(greys[i], lgeom, spec, detect_stages, th, fixed_su=fixed)[0]
             th[SU], th[AU] = su0, 0.0  # Tracker._start
             th_end, phi, frame = run_cascade(greys[i], lgeom, spec, stages, th, fixed_su=fixed,
@@ -738,9 +744,8 @@ def _train_quality_markup(greys, crops, geom, spec, landmarks, stages, x_final, 
               "n_detect": n_pos - n_track,
               "n_neg": len(rows) - n_pos, "train_error_median": float(np.median(err[:n_pos]))}
     for name, part in (("track", slice(0, n_track)), ("detect", slice(n_track, n_pos))):
-        sel = conv_val.copy()
-        sel[:part.start] = False
-        sel[part.stop:] = False
+        sel = np.zeros_like(conv_val)
+        sel[part] = conv_val[part]
         if sel.sum() > 2:  # each kind of fit's own validation rank correlation
             report[f"val_spearman_converged_{name}"] = float(spearmanr(
                 (x[sel] - mu) @ w[:, 0], err[sel]).statistic)
