@@ -744,4 +744,5 @@ def warm_up(spec: FrameSpec | None = None) -> None:
         off = np.zeros((1, 2), np.float32)
         refine._refine_kernel(m, np.eye(2, 3), np.full((1, 2), spec.size / 2.0),
                               spec.cell_offsets_first, spec.cell, spec.grid,
-                              np.float32(spec.clip), w, off, w, off, np.float32(0.5))
+                              np.float32(spec.clip), w, off, w, off, np.float32(0.5),
+                              *refine._NO_JOINT)

@@ -32,7 +32,7 @@ from .adaptations import (
 from .annotations import IBUG68, IMM58
 from .face import AU, N_AU, SU, FaceGeometry
 from .features import FrameSpec, warm_up
-from .refine import LandmarkRefiner
+from .refine import JOINT_GROUPS, JointMaps, LandmarkRefiner
 from .sdm import SdmOptions, SdmStage, fit_ridge, perturb_start, to_grey, train_cascade
 
 __all__ = [
@@ -48,7 +48,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-MODEL_FORMAT = 5
+MODEL_FORMAT = 6
 DEFAULT_MODEL_NAME = settings.DEFAULT_MODEL_NAME
 
 
@@ -252,6 +252,12 @@ class BuildOptions:
     fine_points: tuple[int, ...] = FINE_POINTS  # the iBUG-68 points the fine stage corrects
     #: both refinements also get maps per range of the fitted yaw (radians), blended
     refine_yaw_edges: tuple[float, ...] = (-0.2, 0.2)
+    #: the refinements' joint maps (``refine.JointMaps``) over these groups of points, trained
+    #: on what the per-point maps leave (empty: none); the fine one's only when it corrects
+    #: all 68 points. After the first refinement's joint maps, the fine one's learn nothing
+    #: (validation 1.800 -> 1.800 px, BENCHMARKS.md issue 10 session 14), so it has none.
+    refine_joint: tuple[tuple[int, ...], ...] = JOINT_GROUPS
+    fine_joint: tuple[tuple[int, ...], ...] = ()
     #: training crops' pixels per model unit (the data's faces go up to ~100: the fine frame's
     #: 75 needs crops that have it; the cascade frame's 50 is cut from them by pyrDown)
     crop_scale: tuple[float, float] = (28.0, 110.0)
@@ -436,7 +442,8 @@ def build_model(
     head = heads.get("ibug68")
     if options.refine and head is not None:
         refiner, refine_report, pos = _train_refiner(crops, geom, options.spec, head, samples,
-                                                     rng, options.refine_yaw_edges)
+                                                     rng, options.refine_yaw_edges,
+                                                     options.refine_joint)
         say(f"landmark refinement: alpha {refine_report['alpha']}, val "
             f"{refine_report['val_px_before']:.2f} -> {refine_report['val_px_after']:.2f} px"
             f"{_banks_note(refine_report)}")
@@ -444,7 +451,7 @@ def build_model(
             fine, fine_report = _train_fine(greys, crops, geom, options.spec, options.fine_spec,
                                             head, refiner, samples, pos,
                                             np.asarray(options.fine_points, np.int64),
-                                            options.refine_yaw_edges)
+                                            options.refine_yaw_edges, options.fine_joint)
             say(f"fine refinement: alpha {fine_report['alpha']}, val "
                 f"{fine_report['val_px_before']:.2f} -> {fine_report['val_px_after']:.2f} px"
                 f"{_banks_note(fine_report)} (its frame's pixels)")
@@ -519,6 +526,12 @@ def build_model(
 
 
 def _banks_note(report: dict) -> str:
+    joint = ("" if "val_px_after_joint" not in report else
+             f", with the joint maps: {report['val_px_after_joint']:.2f} px")
+    return _yaw_note(report) + joint
+
+
+def _yaw_note(report: dict) -> str:
     if "val_px_after_banks" not in report:
         return ""
     return f" (per yaw range: {report['val_px_after_banks']:.2f} px)"
@@ -606,7 +619,7 @@ def _point_samples(maps, spec, aff, points, truth):
     return sample_descriptors(maps, spec, pf), (truth @ lin.T + t) - pf
 
 
-def _train_refiner(crops, geom, spec, head, samples, rng, yaw_edges=()):
+def _train_refiner(crops, geom, spec, head, samples, rng, yaw_edges=(), joint=()):
     """Train the landmark refinement on the cascade's final training samples (iBUG crops)."""
     from .refine import train_refiner
 
@@ -620,12 +633,13 @@ def _train_refiner(crops, geom, spec, head, samples, rng, yaw_edges=()):
         desc[r], target[r] = _point_samples(maps, spec, aff, head.points(geom, samples["theta"][j]),
                                             crops[samples["img"][j]].points)
     refiner, report = train_refiner(desc, target, samples["is_val"][idx],
-                                    yaw=samples["theta"][idx][:, 1], yaw_edges=yaw_edges)
+                                    yaw=samples["theta"][idx][:, 1], yaw_edges=yaw_edges,
+                                    joint_groups=joint)
     return refiner, report, idx
 
 
 def _train_fine(greys, crops, geom, spec, fine_spec, head, refiner, samples, idx, points,
-                yaw_edges=()):
+                yaw_edges=(), joint=()):
     """Train the fine refinement on the first refinement's output, same samples.
 
     Each sample's own face frame at ``fine_spec`` is cut from its crop at the sample's final
@@ -644,7 +658,8 @@ def _train_fine(greys, crops, geom, spec, fine_spec, head, refiner, samples, idx
         fmaps, faff = fine_maps(greys[i], fine_spec, th)
         desc[r], target[r] = _point_samples(fmaps, fine_spec, faff, p1, crops[i].points[points])
     return train_refiner(desc, target, samples["is_val"][idx], alphas=(0.03, 0.1, 0.3, 1.0, 3.0),
-                         yaw=samples["theta"][idx][:, 1], yaw_edges=yaw_edges)
+                         yaw=samples["theta"][idx][:, 1], yaw_edges=yaw_edges,
+                         joint_groups=joint if len(points) == 68 else ())
 
 
 def _markup_error(points, crop) -> float:
@@ -841,6 +856,8 @@ def save_model(model: ActiveModel, path: Path) -> None:
         "refine_alpha": None if model.refiner is None else model.refiner.alpha,
         "fine_alpha": None if model.fine is None else model.fine.alpha,
         "refine_banks": _bank_header(model.refiner),
+        "refine_joint_alpha": _joint_alpha(model.refiner),
+        "fine_joint_alpha": _joint_alpha(model.fine),
         "fine_banks": _bank_header(model.fine),
         "fine_spec": None if model.fine_spec is None else model.fine_spec.__dict__,
         "error_threshold": model.error_threshold,
@@ -862,10 +879,19 @@ def save_model(model: ActiveModel, path: Path) -> None:
 
 def _refiner_arrays(name: str, r: LandmarkRefiner) -> dict[str, NDArray]:
     out = {f"{name}_mu": r.mu, f"{name}_w": r.weights, f"{name}_b": r.bias}
+    if r.joint is not None:
+        j = r.joint
+        out.update({f"{name}_joint_order": j.order, f"{name}_joint_starts": j.starts,
+                    f"{name}_joint_wstarts": j.wstarts, f"{name}_joint_w": j.weights,
+                    f"{name}_joint_mu": j.mu, f"{name}_joint_b": j.bias})
     for k, bank in enumerate(r.banks):
         out.update({f"{name}_bank{k}_mu": bank.mu, f"{name}_bank{k}_w": bank.weights,
                     f"{name}_bank{k}_b": bank.bias})
     return out
+
+
+def _joint_alpha(r: LandmarkRefiner | None) -> float | None:
+    return None if r is None or r.joint is None else r.joint.alpha
 
 
 def _bank_header(r: LandmarkRefiner | None) -> dict | None:
@@ -879,14 +905,19 @@ def _load_refiner(name: str, a: dict, header: dict) -> LandmarkRefiner:
     kept = () if not banks else tuple(
         LandmarkRefiner(a[f"{name}_bank{k}_mu"], a[f"{name}_bank{k}_w"], a[f"{name}_bank{k}_b"],
                         alpha) for k, alpha in enumerate(banks["alphas"]))
+    joint = None
+    if f"{name}_joint_w" in a:
+        joint = JointMaps(*(a[f"{name}_joint_{k}"] for k in ("order", "starts", "wstarts", "w",
+                                                              "mu", "b")),
+                          alpha=float(header[f"{name}_joint_alpha"]))
     return LandmarkRefiner(a[f"{name}_mu"], a[f"{name}_w"], a[f"{name}_b"],
                            header[f"{name}_alpha"], kept,
-                           tuple(banks["centres"]) if banks else ())
+                           tuple(banks["centres"]) if banks else (), joint)
 
 
 #: Older formats :func:`load_model` can still read with ``accept_older`` (benchmarks that
 #: compare a new model with the previous one in one run).
-_READABLE_FORMATS = (2, 3, 4)
+_READABLE_FORMATS = (2, 3, 4, 5)
 
 
 def load_model(path: Path, *, with_skin: bool = True, accept_older: bool = False
@@ -897,7 +928,8 @@ def load_model(path: Path, *, with_skin: bool = True, accept_older: bool = False
     the model directory on first use). ``accept_older`` reads the previous format too
     (format 2: no landmark refinement, a linear fit-quality estimate; format 3: no fine
     refinement, trained on crops of up to 60 px per model unit; format 4: no detection
-    cascade, its one cascade trained on tracking and detection starts alike).
+    cascade, its one cascade trained on tracking and detection starts alike; format 5: no
+    joint refinement maps).
 
     Raises
     ------

@@ -7,6 +7,11 @@ orientation descriptor *at that point* (the same face frame and orientation maps
 used) to a 2D correction in frame pixels corrects it: ``delta_k = d_k @ W_k + b_k``. The
 frame is roll- and scale-normalised, so one map serves every pose; the correction is turned
 back into image pixels with the frame's inverse linear part.
+
+On top of the per-point maps, a refiner can hold a joint map per group of points
+(:class:`JointMaps`; :data:`JOINT_GROUPS`: the jaw, each brow, the nostrils, the lips):
+one ridge map from all the group's descriptors to all its corrections, trained on what the
+per-point maps leave. A jaw point then sees the whole contour, a lip the whole mouth.
 """
 
 from __future__ import annotations
@@ -23,7 +28,79 @@ from numpy.typing import NDArray
 from .face import read_out
 from .features import FrameSpec, _sample, face_frame_scaled, frame_maps
 
-__all__ = ["LandmarkRefiner", "fine_maps", "fine_pass", "refine_tail", "train_refiner"]
+__all__ = ["JOINT_GROUPS", "JointMaps", "LandmarkRefiner", "fine_maps", "fine_pass",
+           "refine_tail", "train_joint", "train_refiner"]
+
+#: iBUG-68 point groups of the joint maps: the jaw, each brow, the nostrils, the outer and the
+#: inner lips. The eye corners and the nose bridge (the rigid pitch's points,
+#: ``face.RIGID_LANDMARKS``) are in none: a joint map moves them with what the expression does
+#: to their neighbours (the nostrils, the lids), and the reported pitch with them (measured:
+#: BENCHMARKS.md, issue 10, session 14). The lids gain nothing from one.
+JOINT_GROUPS: tuple[tuple[int, ...], ...] = (
+    tuple(range(0, 17)), tuple(range(17, 22)), tuple(range(22, 27)), tuple(range(31, 36)),
+    tuple(range(48, 60)), tuple(range(60, 68)),
+)
+
+
+def _ro(a: NDArray) -> NDArray:
+    a = np.ascontiguousarray(a)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True)
+class JointMaps:
+    """One ridge map per group of points: all its descriptors to all its corrections.
+
+    ``order`` lists the points group by group (``starts`` bounds each group in it); group
+    ``g``'s map is ``weights[wstarts[g]:wstarts[g + 1]]``, stored transposed: a
+    ``(2 * n_g, n_g * D)`` matrix whose rows ``2 * k``, ``2 * k + 1`` are the ``k``-th
+    point's x and y and whose column ``i * D + j`` is descriptor value ``j`` of the group's
+    ``i``-th point (:meth:`group_matrix` turns it back). ``mu``
+    ``(P, D)`` and ``bias`` ``(P, 2)`` are the training means of the descriptors and of the
+    corrections the maps learnt (what the per-point maps left).
+    """
+
+    order: NDArray[np.int64]
+    starts: NDArray[np.int64]
+    wstarts: NDArray[np.int64]
+    weights: NDArray[np.float32]
+    mu: NDArray[np.float32]
+    bias: NDArray[np.float32]
+    alpha: float
+
+    def group_matrix(self, g: int) -> NDArray[np.float32]:
+        """Group ``g``'s map as its ``(n_g * D, 2 * n_g)`` matrix (a view)."""
+        n_g = int(self.starts[g + 1] - self.starts[g])
+        return self.weights[self.wstarts[g]:self.wstarts[g + 1]].reshape(2 * n_g, -1).T
+
+    @cached_property
+    def offset(self) -> NDArray[np.float32]:
+        """Per point, ``bias - mu @ W`` of its group: the maps as ``d @ W + offset``."""
+        off = self.bias.astype(np.float64).copy()
+        for g in range(len(self.starts) - 1):
+            pts = self.order[self.starts[g]:self.starts[g + 1]]
+            off[pts] -= (self.mu[pts].reshape(-1) @ self.group_matrix(g)).reshape(-1, 2)
+        return _ro(off.astype(np.float32))
+
+    def frame_delta(self, desc: NDArray[np.float32]) -> NDArray[np.float32]:
+        """The joint corrections ``(P, 2)`` for descriptors ``(P, D)`` (numpy; training)."""
+        out = np.empty((desc.shape[0], 2), np.float32)
+        for g in range(len(self.starts) - 1):
+            pts = self.order[self.starts[g]:self.starts[g + 1]]
+            out[pts] = (desc[pts].reshape(-1) @ self.group_matrix(g)).reshape(-1, 2)
+        return out + self.offset
+
+
+#: What the compiled refinement gets for "no joint maps" (the same types as a model's).
+_NO_JOINT = (_ro(np.zeros(0, np.int64)), _ro(np.zeros(1, np.int64)), _ro(np.zeros(1, np.int64)),
+             _ro(np.zeros(0, np.float32)), _ro(np.zeros((0, 2), np.float32)))
+
+
+def _joint_args(joint: JointMaps | None) -> tuple:
+    if joint is None:
+        return _NO_JOINT
+    return joint.order, joint.starts, joint.wstarts, joint.weights, joint.offset
 
 
 @dataclass(frozen=True)
@@ -43,6 +120,7 @@ class LandmarkRefiner:
     alpha: float
     banks: tuple[LandmarkRefiner, ...] = ()
     centres: tuple[float, ...] = ()
+    joint: JointMaps | None = None
 
     def _maps_at(self, yaw: float | None
                  ) -> tuple[LandmarkRefiner, LandmarkRefiner, float]:
@@ -70,6 +148,8 @@ class LandmarkRefiner:
         out = _products(d, a.weights, a.offset)
         if t > 0.0:
             out = (1.0 - np.float32(t)) * out + np.float32(t) * _products(d, b.weights, b.offset)
+        if self.joint is not None:
+            out = out + self.joint.frame_delta(d)
         return out
 
     def refine(self, maps: NDArray, spec: FrameSpec, affine: NDArray[np.float64],
@@ -78,7 +158,9 @@ class LandmarkRefiner:
         """The image points ``(P, 2)`` refined on ``maps``; also the corrections' lengths.
 
         ``maps`` and ``affine`` are the face frame's (image -> frame); the lengths ``(P,)``
-        are those of the frame-pixel corrections (the fit-quality estimate's extra inputs);
+        are those of the per-point maps' frame-pixel corrections, before any joint maps
+        (the fit-quality estimate's extra inputs: how far each point's own appearance would
+        move it);
         ``yaw`` (radians, the fit's) picks the banks. One compiled call
         (:func:`_refine_kernel`), in training and per frame alike.
         """
@@ -88,7 +170,7 @@ class LandmarkRefiner:
                               np.ascontiguousarray(points, dtype=np.float64),
                               spec.cell_offsets_first, spec.cell, spec.grid,
                               np.float32(spec.clip), a.weights, a.offset, b.weights, b.offset,
-                              np.float32(t))
+                              np.float32(t), *_joint_args(self.joint))
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})
@@ -112,12 +194,39 @@ def _products(desc, weights, offset):
     return df
 
 
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})
+def _joint_add(desc, order, starts, wstarts, weights, offset, df):
+    """Add the joint maps' corrections (:class:`JointMaps`) to ``df`` ``(P, 2)``, float32.
+
+    Per group, its descriptors gathered into one vector, then one reassociated (vectorised)
+    dot product per output with that output's row of the stored, transposed map.
+    """
+    n_d = desc.shape[1]
+    for g in range(starts.shape[0] - 1):
+        a0 = starts[g]
+        n_g = starts[g + 1] - a0
+        n_in = n_g * n_d
+        vec = np.empty(n_in, np.float32)
+        for i in range(n_g):
+            p = order[a0 + i]
+            for j in range(n_d):
+                vec[i * n_d + j] = desc[p, j]
+        for o in range(2 * n_g):
+            row = weights[wstarts[g] + o * n_in:wstarts[g] + (o + 1) * n_in]  # a view
+            s = np.float32(0.0)
+            for j in range(n_in):
+                s += vec[j] * row[j]
+            p = order[a0 + o // 2]
+            df[p, o % 2] += s + offset[p, o % 2]
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def _refine_kernel(maps, affine, points, first_offset, cell, grid, clip, weights, offset,
-                   weights_b, offset_b, t):
+                   weights_b, offset_b, t, j_order, j_starts, j_wstarts, j_weights, j_offset):
     """:meth:`LandmarkRefiner.refine` in one call: refined points and frame corrections.
 
-    The corrections are ``weights``' blended with a share ``t`` of ``weights_b``'s.
+    The corrections are ``weights``' blended with a share ``t`` of ``weights_b``'s, plus the
+    joint maps' (``j_*``, :func:`_joint_args`; none when ``j_starts`` has one entry).
     """
     n_pts = points.shape[0]
     a, b, c, d = affine[0, 0], affine[0, 1], affine[1, 0], affine[1, 1]
@@ -134,14 +243,17 @@ def _refine_kernel(maps, affine, points, first_offset, cell, grid, clip, weights
         for p in range(n_pts):
             df[p, 0] = (one - t) * df[p, 0] + t * df_b[p, 0]
             df[p, 1] = (one - t) * df[p, 1] + t * df_b[p, 1]
+    lengths = np.empty(n_pts, np.float32)  # the per-point maps' (a local misfit measure)
+    for p in range(n_pts):
+        lengths[p] = np.float32(math.sqrt(np.float64(df[p, 0] * df[p, 0] + df[p, 1] * df[p, 1])))
+    if j_starts.shape[0] > 1:
+        _joint_add(desc, j_order, j_starts, j_wstarts, j_weights, j_offset, df)
     det = a * d - b * c
     out = np.empty((n_pts, 2))
-    lengths = np.empty(n_pts, np.float32)
     for p in range(n_pts):  # back to image pixels: points + df @ (lin^-1)^T
         dx, dy = np.float64(df[p, 0]), np.float64(df[p, 1])
         out[p, 0] = points[p, 0] + (dx * d - dy * b) / det
         out[p, 1] = points[p, 1] + (-dx * c + dy * a) / det
-        lengths[p] = np.float32(math.sqrt(np.float64(df[p, 0] * df[p, 0] + df[p, 1] * df[p, 1])))
     return out, lengths
 
 
@@ -190,6 +302,105 @@ def fine_pass(fine: LandmarkRefiner, spec: FrameSpec, which: NDArray[np.int64], 
 
 
 def train_refiner(
+    desc: NDArray[np.float32],
+    target: NDArray[np.float64],
+    is_val: NDArray[np.bool_],
+    alphas: Sequence[float] = (0.1, 0.3, 1.0, 3.0, 10.0),
+    yaw: NDArray[np.float64] | None = None,
+    yaw_edges: Sequence[float] = (),
+    joint_groups: Sequence[Sequence[int]] = (),
+    joint_alphas: Sequence[float] = (0.3, 1.0, 3.0, 10.0),
+) -> tuple[LandmarkRefiner, dict]:
+    """Per-point ridge regressions, then the joint maps of ``joint_groups`` on what they leave.
+
+    The per-point maps are :func:`_train_point_maps`'s. With ``joint_groups``, the
+    :class:`JointMaps` of :func:`train_joint` are trained on the residuals of the refiner so
+    far (its banks included) and attached; the report gains ``joint`` and its
+    ``val_px_after_joint``. Those residuals are the kept refiner's, refitted on all people,
+    so the joint maps' validation figures start from its (slightly lower) in-sample error.
+    """
+    refiner, report = _train_point_maps(desc, target, is_val, alphas, yaw, yaw_edges)
+    if not joint_groups:
+        return refiner, report
+    ys = np.zeros(len(desc)) if yaw is None else yaw
+    pred = np.stack([refiner.frame_delta(desc[i], float(ys[i]) if yaw is not None else None)
+                     for i in range(len(desc))])
+    joint, jrep = train_joint(desc, target - pred, is_val, joint_groups, joint_alphas)
+    report["joint"] = jrep
+    report["val_px_after_joint"] = jrep["val_px_after"]
+    return replace(refiner, joint=joint), report
+
+
+def train_joint(
+    desc: NDArray[np.float32],
+    target: NDArray[np.float64],
+    is_val: NDArray[np.bool_],
+    groups: Sequence[Sequence[int]] = JOINT_GROUPS,
+    alphas: Sequence[float] = (0.3, 1.0, 3.0, 10.0),
+) -> tuple[JointMaps, dict]:
+    """One ridge map per group of points; one strength for all, chosen on held-out people.
+
+    ``target`` ``(n, P, 2)`` is what the maps should learn (the per-point maps' residuals);
+    the validation errors in the report are over all ``P`` points (those in no group keep
+    their residual). The strength is ``alpha`` times the mean diagonal of each group's centred Gram matrix,
+    as the per-point maps'. Scored on the validation people with maps fitted on the others,
+    then refitted on all samples.
+    """
+    n, n_pts, d = desc.shape
+    tr = ~is_val
+    order = np.concatenate([np.asarray(g, np.int64) for g in groups])
+    if len(set(order.tolist())) != len(order) or order.min() < 0 or order.max() >= n_pts:
+        raise ValueError("train_joint: the groups must be disjoint points of the refiner")
+    mu = desc.mean(0, dtype=np.float64)
+    bias = target.mean(0)
+
+    def moments(g: Sequence[int], rows: NDArray[np.bool_]):
+        x = desc[:, list(g)][rows].reshape(int(rows.sum()), -1)
+        y = target[:, list(g)][rows].reshape(int(rows.sum()), -1)
+        m, ym = x.mean(0, dtype=np.float64), y.mean(0)
+        xc = x - m.astype(np.float32)
+        return m, ym, (xc.T @ xc).astype(np.float64), (xc.T @ (y - ym).astype(np.float32))
+
+    def solve(mom, alpha: float) -> tuple[NDArray, NDArray]:
+        m, ym, gram, r = mom
+        lam = alpha * np.trace(gram) / gram.shape[0]
+        w = np.linalg.solve(gram + lam * np.eye(gram.shape[0]), r.astype(np.float64))
+        return w, ym - m @ w
+
+    # per validation sample and point: the error left, the ungrouped points' as they are
+    base = np.linalg.norm(target[is_val], axis=2)
+    err = {a: base.copy() for a in alphas}
+    for g in groups:
+        mom = moments(g, tr)
+        xv = desc[:, list(g)][is_val].reshape(int(is_val.sum()), -1)
+        yv = target[:, list(g)][is_val].reshape(int(is_val.sum()), -1, 2)
+        for a in alphas:
+            w, off = solve(mom, a)
+            err[a][:, list(g)] = np.linalg.norm(yv - (xv @ w + off).reshape(len(xv), -1, 2),
+                                                axis=2)
+    scores = {a: float(e.mean()) for a, e in err.items()}
+    best = min(scores, key=lambda a: scores[a])
+    blocks = []
+    for g in groups:
+        w, _ = solve(moments(g, np.ones(n, bool)), best)
+        blocks.append(np.ascontiguousarray(w.T, dtype=np.float32).reshape(-1))
+    sizes = np.array([0] + [len(b) for b in blocks])
+    joint = JointMaps(
+        order=_ro(order),
+        starts=_ro(np.cumsum([0] + [len(g) for g in groups]).astype(np.int64)),
+        wstarts=_ro(np.cumsum(sizes).astype(np.int64)),
+        weights=_ro(np.concatenate(blocks)),
+        mu=_ro(mu.astype(np.float32)),
+        bias=_ro(bias.astype(np.float32)),
+        alpha=float(best),
+    )
+    report = {"alpha": float(best), "val_px_before": float(base.mean()),
+              "val_px_after": scores[best],
+              "val_px_by_alpha": {str(k): v for k, v in scores.items()}}
+    return joint, report
+
+
+def _train_point_maps(
     desc: NDArray[np.float32],
     target: NDArray[np.float64],
     is_val: NDArray[np.bool_],

@@ -10,8 +10,10 @@ import cv2
 import numpy as np
 import pytest
 
+from service.core.face import RIGID_LANDMARKS
 from service.core.features import FrameSpec, frame_maps, gradient_maps, orientation_maps
 from service.core.model import load_model, save_model
+from service.core.refine import JOINT_GROUPS
 from service.core.tracker import Tracker, TrackerOptions
 
 
@@ -67,6 +69,9 @@ def test_the_fine_refinement_is_stored_and_loaded(fine_model, tmp_path):
     path = tmp_path / "m.npz"
     save_model(replace(fine_model, paper=None), path)
     back = load_model(path, with_skin=False)
+    # the first refinement has joint maps over the default groups, the fine one none (its
+    # joint maps learn nothing after the first one's: BuildOptions.fine_joint)
+    assert fine_model.refiner.joint is not None and fine_model.fine.joint is None
     assert back.fine_spec == fine_model.fine_spec
     np.testing.assert_array_equal(back.fine_points, fine_model.fine_points)
     for got, want in ((back.fine, fine_model.fine), (back.refiner, fine_model.refiner)):
@@ -75,6 +80,17 @@ def test_the_fine_refinement_is_stored_and_loaded(fine_model, tmp_path):
         for g, w in zip((got, *got.banks), (want, *want.banks), strict=True):
             for name in ("mu", "weights", "bias"):
                 np.testing.assert_array_equal(getattr(g, name), getattr(w, name))
+        if want.joint is None:
+            assert got.joint is None
+            continue
+        assert got.joint is not None and got.joint.alpha == want.joint.alpha
+        for name in ("order", "starts", "wstarts", "weights", "mu", "bias", "offset"):
+            np.testing.assert_array_equal(getattr(got.joint, name), getattr(want.joint, name))
+        assert [tuple(got.joint.order[a:b]) for a, b in zip(
+            got.joint.starts[:-1], got.joint.starts[1:], strict=True)] == list(JOINT_GROUPS)
+    # the rigid pitch's points are in no group: the joint maps do not move them
+    grouped = {int(p) for g in JOINT_GROUPS for p in g}
+    assert not grouped & {int(p) for p in RIGID_LANDMARKS}
 
 
 def test_decode_scale_keeps_the_fine_frames_resolution(fine_model, data_dir):

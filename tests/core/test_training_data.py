@@ -129,6 +129,48 @@ def test_refiner_learns_a_per_point_linear_map():
     assert rep["val_px_after"] < 0.1 * rep["val_px_before"]
 
 
+def test_joint_maps_learn_what_a_point_owes_its_neighbours():
+    """Each point's correction depends on the next point's descriptor too: the per-point maps
+    cannot learn that, the joint map of their group can. The compiled refinement applies the
+    joint maps exactly as the numpy ones."""
+    from service.core.features import FrameSpec, orientation_maps, sample_descriptors
+
+    rng = np.random.default_rng(2)
+    spec = FrameSpec()
+    n, p, d = 3000, 6, spec.desc_len
+    desc = rng.normal(size=(n, p, d)).astype(np.float32)
+    w_own, w_next = rng.normal(size=(p, d, 2)) / d, rng.normal(size=(p, d, 2)) / d
+    target = (np.einsum("npd,pdc->npc", desc, w_own)
+              + np.einsum("npd,pdc->npc", np.roll(desc, -1, axis=1), w_next))
+    target += 0.01 * rng.normal(size=target.shape)
+    groups = ((0, 1, 2), (3, 4, 5))
+    val = np.arange(n) % 5 == 0
+    ref, rep = train_refiner(desc, target, val, alphas=(1e-3, 1e-2), joint_groups=groups,
+                             joint_alphas=(1e-3, 1e-2))
+    alone, _ = train_refiner(desc, target, val, alphas=(1e-3, 1e-2))
+    assert alone.joint is None and ref.joint is not None
+    # the next point's part is learnt inside a group (points 2 and 5 take theirs across one)
+    assert rep["val_px_after_joint"] < 0.75 * rep["val_px_after"]
+    err = np.linalg.norm(np.stack([ref.frame_delta(desc[i]) for i in np.flatnonzero(val)])
+                         - target[val], axis=2).mean(0)
+    assert err[[0, 1, 3, 4]].max() < 0.5 * err[[2, 5]].min()
+    # compiled and numpy alike, on real maps
+    maps = orientation_maps(rng.uniform(0, 255, (spec.size, spec.size)).astype(np.float32),
+                            spec)
+    pts = rng.uniform(20, spec.size - 20, (p, 2))
+    got, lengths = ref.refine(maps, spec, np.eye(2, 3), pts)
+    want = ref.frame_delta(sample_descriptors(maps, spec, pts))
+    np.testing.assert_allclose(got - pts, want, atol=1e-4)
+    # the per-point maps are the same with or without the joint ones, and so are the
+    # lengths (the fit-quality estimate's inputs: the per-point maps' corrections)
+    np.testing.assert_array_equal(ref.weights, alone.weights)
+    np.testing.assert_array_equal(lengths, alone.refine(maps, spec, np.eye(2, 3), pts)[1])
+    np.testing.assert_allclose(alone.refine(maps, spec, np.eye(2, 3), pts)[0] - pts,
+                               alone.frame_delta(sample_descriptors(maps, spec, pts)), atol=1e-4)
+    with pytest.raises(ValueError):  # groups that share a point
+        train_refiner(desc, target, val, joint_groups=((0, 1), (1, 2)))
+
+
 def test_model_refines_landmarks_and_estimates_their_error(model, lfpw_test_faces):
     """The built model's refinement and fit-quality estimate on held-out faces: the refined
     read-out is nearer the markup than the mesh's, and the estimate ranks the errors."""
