@@ -740,7 +740,7 @@ def warm_up(spec: FrameSpec | None = None) -> None:
     face.read_out(th, ro(np.zeros(3 * k)), ro(np.zeros((3 * k, n_par - 6))),
                   ro(np.zeros(1, np.int64)), ro(np.zeros((1, 3))))
     for m in (maps, gmaps):  # both refinements, blending two banks (one signature)
-        w = ro(np.zeros((1, spec.grid * spec.grid * m.shape[2], 2), np.float32))
+        w = ro(np.zeros((1, 2, spec.grid * spec.grid * m.shape[2]), np.float32))  # weights_t
         off = np.zeros((1, 2), np.float32)
         refine._refine_kernel(m, np.eye(2, 3), np.full((1, 2), spec.size / 2.0),
                               spec.cell_offsets_first, spec.cell, spec.grid,

@@ -136,6 +136,11 @@ class LandmarkRefiner:
         return self.banks[-1], self.banks[-1], 0.0
 
     @cached_property
+    def weights_t(self) -> NDArray[np.float32]:
+        """The maps as ``(P, 2, D)``, contiguous and read-only: what the products read."""
+        return _ro(self.weights.transpose(0, 2, 1).astype(np.float32))
+
+    @cached_property
     def offset(self) -> NDArray[np.float32]:
         """``bias - mu @ W`` per point: the map as ``d @ W + offset``."""
         return (self.bias - np.einsum("pd,pdc->pc", self.mu, self.weights)).astype(np.float32)
@@ -145,9 +150,9 @@ class LandmarkRefiner:
         """Corrections ``(P, 2)`` (frame pixels) for descriptors ``(P, D)`` (at ``yaw``)."""
         a, b, t = self._maps_at(yaw)
         d = np.ascontiguousarray(desc, dtype=np.float32)
-        out = _products(d, a.weights, a.offset)
+        out = _products(d, a.weights_t, a.offset)
         if t > 0.0:
-            out = (1.0 - np.float32(t)) * out + np.float32(t) * _products(d, b.weights, b.offset)
+            out = (1.0 - np.float32(t)) * out + np.float32(t) * _products(d, b.weights_t, b.offset)
         if self.joint is not None:
             out = out + self.joint.frame_delta(d)
         return out
@@ -169,26 +174,31 @@ class LandmarkRefiner:
         return _refine_kernel(np.ascontiguousarray(m), affine,
                               np.ascontiguousarray(points, dtype=np.float64),
                               spec.cell_offsets_first, spec.cell, spec.grid,
-                              np.float32(spec.clip), a.weights, a.offset, b.weights, b.offset,
+                              np.float32(spec.clip), a.weights_t, a.offset, b.weights_t, b.offset,
                               np.float32(t), *_joint_args(self.joint))
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})
-def _products(desc, weights, offset):
+def _products(desc, weights_t, offset):
     """The per-point ``(1, D) @ (D, 2)`` products plus offsets, float32.
 
-    Reassociated (vectorised) sums: the order differs from numpy's matmul in the last bits
-    only (corrections of a few hundredths of a pixel are equal to ~1e-6 px).
+    ``weights_t`` is the maps transposed, ``(P, 2, D)`` (:attr:`LandmarkRefiner.weights_t`):
+    each output a dot product over contiguous rows, reassociated (vectorised; 4-5 times
+    faster than reading ``(P, D, 2)`` with its stride). The order of the sums differs from
+    numpy's matmul in the last bits only (corrections of a few hundredths of a pixel are
+    equal to ~1e-6 px).
     """
     n_pts, n_d = desc.shape
     df = np.empty((n_pts, 2), np.float32)
     for p in range(n_pts):
+        d = desc[p]
+        w0 = weights_t[p, 0]
+        w1 = weights_t[p, 1]
         s0 = np.float32(0.0)
         s1 = np.float32(0.0)
         for j in range(n_d):
-            v = desc[p, j]
-            s0 += v * weights[p, j, 0]
-            s1 += v * weights[p, j, 1]
+            s0 += d[j] * w0[j]
+            s1 += d[j] * w1[j]
         df[p, 0] = s0 + offset[p, 0]
         df[p, 1] = s1 + offset[p, 1]
     return df
