@@ -25,7 +25,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from .face import read_out
+from .face import _ro, read_out
 from .features import FrameSpec, _sample, face_frame_scaled, frame_maps
 
 __all__ = ["JOINT_GROUPS", "JointMaps", "LandmarkRefiner", "fine_maps", "fine_pass",
@@ -40,12 +40,6 @@ JOINT_GROUPS: tuple[tuple[int, ...], ...] = (
     tuple(range(0, 17)), tuple(range(17, 22)), tuple(range(22, 27)), tuple(range(31, 36)),
     tuple(range(48, 60)), tuple(range(60, 68)),
 )
-
-
-def _ro(a: NDArray) -> NDArray:
-    a = np.ascontiguousarray(a)
-    a.setflags(write=False)
-    return a
 
 
 @dataclass(frozen=True)
@@ -352,9 +346,9 @@ def train_joint(
 
     ``target`` ``(n, P, 2)`` is what the maps should learn (the per-point maps' residuals);
     the validation errors in the report are over all ``P`` points (those in no group keep
-    their residual). The strength is ``alpha`` times the mean diagonal of each group's centred Gram matrix,
-    as the per-point maps'. Scored on the validation people with maps fitted on the others,
-    then refitted on all samples.
+    their residual). The strength is ``alpha`` times the mean diagonal of each group's
+    centred Gram matrix, as the per-point maps'. Scored on the validation people with maps
+    fitted on the others, then refitted on all samples.
     """
     n, n_pts, d = desc.shape
     tr = ~is_val
