@@ -21,6 +21,7 @@ training set: on these faces dlib is scored on images it was trained on, ours ne
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import sys
 import time
@@ -83,7 +84,16 @@ def main(argv=None) -> int:
     ap.add_argument("--n-frames", type=int, default=150)
     ap.add_argument("--limit", type=int, default=None, help="first N faces per source and fold")
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "cv.json")
+    ap.add_argument("--build-option", action="append", default=[], metavar="NAME=VALUE",
+                    help="a BuildOptions field for the fold models, VALUE a Python literal "
+                         "(e.g. 'refine_joint=()'); the fold models are saved beside --out")
     args = ap.parse_args(argv)
+    overrides = {}
+    for opt in args.build_option:
+        name, _, value = opt.partition("=")
+        if name not in BuildOptions.__dataclass_fields__:
+            ap.error(f"--build-option: BuildOptions has no field {name!r}")
+        overrides[name] = ast.literal_eval(value)
     data = settings.data_dir()
     t0 = time.perf_counter()
     anns = list(iter_dataset(data))
@@ -99,7 +109,8 @@ def main(argv=None) -> int:
         else:
             log(f"fold {fi + 1}/{len(folds)}: building without {len(held)} people")
             model = build_model(data, BuildOptions(fits=fits, paper=False,
-                                                   person_filter=lambda p, h=held: p not in h),
+                                                   person_filter=lambda p, h=held: p not in h,
+                                                   **overrides),
                                 progress=log)
             path.parent.mkdir(parents=True, exist_ok=True)
             save_model(model, path)
@@ -112,6 +123,7 @@ def main(argv=None) -> int:
                                     np.random.default_rng(fi), sources=SCORED))
     peer.close()
     res: dict = {"command": " ".join(sys.argv), "peer": peer.info, "folds": len(folds),
+                 "build_options": {k: repr(v) for k, v in overrides.items()},
                  "people_per_fold": [len(h) for h in folds],
                  "stills": {"detector_misses": {}, "sets": pooled(rows, GROUPS)}}
     for r in rows:
