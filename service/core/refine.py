@@ -50,9 +50,9 @@ class JointMaps:
     ``g``'s map is ``weights[wstarts[g]:wstarts[g + 1]]``, stored transposed: a
     ``(2 * n_g, n_g * D)`` matrix whose rows ``2 * k``, ``2 * k + 1`` are the ``k``-th
     point's x and y and whose column ``i * D + j`` is descriptor value ``j`` of the group's
-    ``i``-th point (:meth:`group_matrix` turns it back). ``mu``
-    ``(P, D)`` and ``bias`` ``(P, 2)`` are the training means of the descriptors and of the
-    corrections the maps learnt (what the per-point maps left).
+    ``i``-th point (:meth:`group_matrix` turns it back). ``mu`` ``(P, D)`` and ``bias``
+    ``(P, 2)`` are the training means of the descriptors and of the corrections the maps
+    learnt (what the per-point maps left).
     """
 
     order: NDArray[np.int64]
@@ -229,8 +229,9 @@ def _refine_kernel(maps, affine, points, first_offset, cell, grid, clip, weights
                    weights_b, offset_b, t, j_order, j_starts, j_wstarts, j_weights, j_offset):
     """:meth:`LandmarkRefiner.refine` in one call: refined points and frame corrections.
 
-    The corrections are ``weights``' blended with a share ``t`` of ``weights_b``'s, plus the
-    joint maps' (``j_*``, :func:`_joint_args`; none when ``j_starts`` has one entry).
+    The corrections are ``weights``' blended with a share ``t`` of ``weights_b``'s (both
+    transposed, :attr:`LandmarkRefiner.weights_t`), plus the joint maps' (``j_*``,
+    :func:`_joint_args`; none when ``j_starts`` has one entry).
     """
     n_pts = points.shape[0]
     a, b, c, d = affine[0, 0], affine[0, 1], affine[1, 0], affine[1, 1]

@@ -72,6 +72,8 @@ def test_the_fine_refinement_is_stored_and_loaded(fine_model, tmp_path):
     # the first refinement has joint maps over the default groups, the fine one none (its
     # joint maps learn nothing after the first one's: BuildOptions.fine_joint)
     assert fine_model.refiner.joint is not None and fine_model.fine.joint is None
+    rep = fine_model.info["refine_report"]  # they lower the held-out people's error
+    assert rep["val_px_after_joint"] < 0.99 * min(rep["val_px_after"], rep["val_px_after_banks"])
     assert back.fine_spec == fine_model.fine_spec
     np.testing.assert_array_equal(back.fine_points, fine_model.fine_points)
     for got, want in ((back.fine, fine_model.fine), (back.refiner, fine_model.refiner)):
