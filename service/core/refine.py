@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 
 from .face import _ro, read_out
 from .features import FrameSpec, _sample, face_frame_scaled, frame_maps
+from .sdm import RidgeSolver
 
 __all__ = ["JOINT_GROUPS", "JointMaps", "LandmarkRefiner", "fine_maps", "fine_pass",
            "refine_tail", "train_joint", "train_refiner"]
@@ -327,8 +328,7 @@ def train_refiner(
     refiner, report = _train_point_maps(desc, target, is_val, alphas, yaw, yaw_edges)
     if not joint_groups:
         return refiner, report
-    ys = np.zeros(len(desc)) if yaw is None else yaw
-    pred = np.stack([refiner.frame_delta(desc[i], float(ys[i]) if yaw is not None else None)
+    pred = np.stack([refiner.frame_delta(desc[i], None if yaw is None else float(yaw[i]))
                      for i in range(len(desc))])
     joint, jrep = train_joint(desc, target - pred, is_val, joint_groups, joint_alphas)
     report["joint"] = jrep
@@ -351,7 +351,7 @@ def train_joint(
     centred Gram matrix, as the per-point maps'. Scored on the validation people with maps
     fitted on the others, then refitted on all samples.
     """
-    n, n_pts, d = desc.shape
+    n, n_pts = desc.shape[:2]
     tr = ~is_val
     order = np.concatenate([np.asarray(g, np.int64) for g in groups])
     if len(set(order.tolist())) != len(order) or order.min() < 0 or order.max() >= n_pts:
@@ -359,36 +359,26 @@ def train_joint(
     mu = desc.mean(0, dtype=np.float64)
     bias = target.mean(0)
 
-    def moments(g: Sequence[int], rows: NDArray[np.bool_]):
-        x = desc[:, list(g)][rows].reshape(int(rows.sum()), -1)
-        y = target[:, list(g)][rows].reshape(int(rows.sum()), -1)
-        m, ym = x.mean(0, dtype=np.float64), y.mean(0)
-        xc = x - m.astype(np.float32)
-        return m, ym, (xc.T @ xc).astype(np.float64), (xc.T @ (y - ym).astype(np.float32))
-
-    def solve(mom, alpha: float) -> tuple[NDArray, NDArray]:
-        m, ym, gram, r = mom
-        lam = alpha * np.trace(gram) / gram.shape[0]
-        w = np.linalg.solve(gram + lam * np.eye(gram.shape[0]), r.astype(np.float64))
-        return w, ym - m @ w
+    def rows_of(g: Sequence[int], rows: NDArray[np.bool_]) -> tuple[NDArray, NDArray]:
+        m = int(rows.sum())
+        return desc[:, list(g)][rows].reshape(m, -1), target[:, list(g)][rows].reshape(m, -1)
 
     # per validation sample and point: the error left, the ungrouped points' as they are
     base = np.linalg.norm(target[is_val], axis=2)
     err = {a: base.copy() for a in alphas}
     for g in groups:
-        mom = moments(g, tr)
-        xv = desc[:, list(g)][is_val].reshape(int(is_val.sum()), -1)
-        yv = target[:, list(g)][is_val].reshape(int(is_val.sum()), -1, 2)
+        solver = RidgeSolver(*rows_of(g, tr))
+        xv, yv = rows_of(g, is_val)
         for a in alphas:
-            w, off = solve(mom, a)
-            err[a][:, list(g)] = np.linalg.norm(yv - (xv @ w + off).reshape(len(xv), -1, 2),
-                                                axis=2)
+            m, w, b = solver.solve(a)
+            pred = (xv - m) @ w + b
+            err[a][:, list(g)] = np.linalg.norm((yv - pred).reshape(len(xv), -1, 2), axis=2)
     scores = {a: float(e.mean()) for a, e in err.items()}
     best = min(scores, key=lambda a: scores[a])
     blocks = []
     for g in groups:
-        w, _ = solve(moments(g, np.ones(n, bool)), best)
-        blocks.append(np.ascontiguousarray(w.T, dtype=np.float32).reshape(-1))
+        _, w, _ = RidgeSolver(*rows_of(g, np.ones(n, bool))).solve(best)
+        blocks.append(np.ascontiguousarray(w.T).reshape(-1))
     sizes = np.array([0] + [len(b) for b in blocks])
     joint = JointMaps(
         order=_ro(order),
