@@ -96,8 +96,10 @@ IBUG68_MIRROR = np.array(
     + [64, 63, 62, 61, 60, 67, 66, 65], dtype=np.int64)
 
 
-def _fit_one(args: tuple[Annotated, str, float]) -> tuple[NDArray[np.float64] | None, float, str]:
-    ann, wfm_path, depth_scale = args
+def _fit_one(
+    args: tuple[Annotated, str, float, float],
+) -> tuple[NDArray[np.float64] | None, float, str]:
+    ann, wfm_path, depth_scale, max_residual = args
     geom = _geometry(wfm_path, depth_scale)
     if ann.iod < MIN_IOD:
         return None, float("nan"), f"face too small (IOD {ann.iod:.1f} px)"
@@ -105,8 +107,8 @@ def _fit_one(args: tuple[Annotated, str, float]) -> tuple[NDArray[np.float64] | 
     fit = fit_landmarks(geom, t, v, w, ann.iod, FitOptions())
     if not np.all(np.isfinite(fit.theta)):
         return None, float("nan"), "fit diverged"
-    if fit.residual > MAX_FIT_RESIDUAL:
-        return None, fit.residual, f"residual {fit.residual:.3f} > {MAX_FIT_RESIDUAL}"
+    if fit.residual > max_residual:
+        return None, fit.residual, f"residual {fit.residual:.3f} > {max_residual}"
     return fit.theta, fit.residual, ""
 
 
@@ -129,8 +131,12 @@ def fit_dataset(
     progress: Callable[[int, int], None] | None = None,
     anns: Sequence[Annotated] | None = None,
     depth_scale: float = 1.0,
+    max_residual: float | None = None,
 ) -> tuple[list[Adaptation], list[tuple[Annotated, str]]]:
     """Fit CANDIDE-3 (its depth times ``depth_scale``) to every annotated face.
+
+    A fit whose residual is over ``max_residual`` (default :data:`MAX_FIT_RESIDUAL`) is
+    rejected.
 
     Returns
     -------
@@ -140,7 +146,8 @@ def fit_dataset(
     items = list(iter_dataset(data_dir)) if anns is None else list(anns)
     accepted: list[Adaptation] = []
     rejected: list[tuple[Annotated, str]] = []
-    args = [(a, str(wfm_path), float(depth_scale)) for a in items]
+    limit = MAX_FIT_RESIDUAL if max_residual is None else float(max_residual)
+    args = [(a, str(wfm_path), float(depth_scale), limit) for a in items]
     if n_workers > 1:
         with ProcessPoolExecutor(n_workers) as ex:
             results = ex.map(_fit_one, args, chunksize=16)
@@ -150,7 +157,8 @@ def fit_dataset(
                     progress(k + 1, len(items))
     else:
         for k, a in enumerate(items):
-            _collect(a, _fit_one((a, str(wfm_path), float(depth_scale))), accepted, rejected)
+            _collect(a, _fit_one((a, str(wfm_path), float(depth_scale), limit)), accepted,
+                     rejected)
             if progress:
                 progress(k + 1, len(items))
     for a, why in rejected:

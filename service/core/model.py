@@ -269,6 +269,21 @@ class BuildOptions:
     #: the closed ones and the synthetic video 2-4 % worse; off (1) by default
     open_mouth_gap: float = 0.2
     open_mouth_copies: int = 1
+    #: faces whose fit is rejected for its residual alone (over ``MAX_FIT_RESIDUAL``, up to
+    #: this; 0: none) train the two landmark refinements, never the cascades: their markup
+    #: is the refinements' target, their poor fit only where the cascade's starts are drawn
+    #: (:func:`_rare_samples`). Most are wide-open mouths and strong yaws, which the
+    #: cascades' labels cannot hold (accepting them into the cascades' training cost the
+    #: typical face: session 9). 163 faces at 0.15. Each is cut ``rare_copies`` times (with
+    #: its mirror image); 3 copies cost the closed mouths more than the open ones gained
+    #: (BENCHMARKS.md, issue 10, session 15)
+    rare_residual: float = 0.15
+    rare_copies: int = 1
+    #: the refinements also train on this many fits of the detection path (one per crop
+    #: drawn, :func:`_detect_samples`), beside the main cascade's tracking samples, which
+    #: all start near the truth: a detection's fit (every still, every re-acquisition) is
+    #: further off
+    refine_detect_fits: int = 4000
     max_images: int | None = None  # a seeded subsample of the faces (quick experiments)
     #: CANDIDE-3's depths (the mean shape's and every unit's z) are multiplied by this before
     #: the fits and everything after them (``FaceGeometry.depth_scaled``). CANDIDE-3's nose
@@ -295,7 +310,7 @@ def _box_to_pose(adaptations: list[Adaptation]) -> NDArray[np.float64]:
 
 
 def _cached_fits(data: Path, wfm: Path, anns, n_workers: int, progress,
-                 depth_scale: float = 1.0):
+                 depth_scale: float = 1.0, max_residual: float | None = None):
     """``fit_dataset`` with an on-disk cache keyed by the markups, fitting code and limits."""
     import pickle
 
@@ -306,6 +321,8 @@ def _cached_fits(data: Path, wfm: Path, anns, n_workers: int, progress,
     for src in (fitting.__file__, ann_mod.__file__, wfm):
         h.update(Path(src).read_bytes())
     h.update(repr((adaptations.MAX_FIT_RESIDUAL, adaptations.MIN_IOD)).encode())
+    if max_residual is not None:
+        h.update(repr(("max_residual", float(max_residual))).encode())
     if depth_scale != 1.0:
         h.update(repr(("depth_scale", float(depth_scale))).encode())
     for a in anns:
@@ -319,7 +336,7 @@ def _cached_fits(data: Path, wfm: Path, anns, n_workers: int, progress,
         except (OSError, pickle.UnpicklingError, EOFError, AttributeError):
             log.warning("ignoring unreadable fit cache %s", cache)
     res = fit_dataset(data, wfm, n_workers=n_workers, progress=progress, anns=anns,
-                      depth_scale=depth_scale)
+                      depth_scale=depth_scale, max_residual=max_residual)
     cache.parent.mkdir(parents=True, exist_ok=True)
     tmp = cache.with_suffix(".tmp")
     with tmp.open("wb") as f:
@@ -440,10 +457,19 @@ def build_model(
     refiner, refine_report = None, None
     fine, fine_report = None, None
     head = heads.get("ibug68")
+    extra: list[dict] = []
     if options.refine and head is not None:
+        for ex in (_rare_samples(data, wfm, rejected, options, geom, perm, su_mean,
+                                 geom.subset(landmarks), stages, samples, crops, say)
+                   if options.rare_residual > 0 else None,
+                   _detect_samples(greys, crops, options, geom.subset(landmarks), stages,
+                                   detect_stages, su_mean, samples, options.refine_detect_fits,
+                                   say)):
+            if ex is not None:
+                extra.append(ex)
         refiner, refine_report, pos = _train_refiner(crops, geom, options.spec, head, samples,
                                                      rng, options.refine_yaw_edges,
-                                                     options.refine_joint)
+                                                     options.refine_joint, extra)
         say(f"landmark refinement: alpha {refine_report['alpha']}, val "
             f"{refine_report['val_px_before']:.2f} -> {refine_report['val_px_after']:.2f} px"
             f"{_banks_note(refine_report)}")
@@ -451,7 +477,7 @@ def build_model(
             fine, fine_report = _train_fine(greys, crops, geom, options.spec, options.fine_spec,
                                             head, refiner, samples, pos,
                                             np.asarray(options.fine_points, np.int64),
-                                            options.refine_yaw_edges, options.fine_joint)
+                                            options.refine_yaw_edges, options.fine_joint, extra)
             say(f"fine refinement: alpha {fine_report['alpha']}, val "
                 f"{fine_report['val_px_before']:.2f} -> {fine_report['val_px_after']:.2f} px"
                 f"{_banks_note(fine_report)} (its frame's pixels)")
@@ -619,27 +645,143 @@ def _point_samples(maps, spec, aff, points, truth):
     return sample_descriptors(maps, spec, pf), (truth @ lin.T + t) - pf
 
 
-def _train_refiner(crops, geom, spec, head, samples, rng, yaw_edges=(), joint=()):
-    """Train the landmark refinement on the cascade's final training samples (iBUG crops)."""
+def _train_refiner(crops, geom, spec, head, samples, rng, yaw_edges=(), joint=(), extra=()):
+    """Train the landmark refinement on the cascade's final training samples (iBUG crops).
+
+    ``extra`` adds more sets of samples after the cascade's (:func:`_rare_samples`,
+    :func:`_detect_samples`).
+    """
     from .refine import train_refiner
 
     idx = np.array([j for j, i in enumerate(samples["img"]) if crops[i].points is not None])
     if len(idx) > _REFINE_SAMPLES:
         idx = np.sort(rng.choice(idx, _REFINE_SAMPLES, replace=False))
-    desc = np.empty((len(idx), 68, spec.desc_len), np.float32)
-    target = np.empty((len(idx), 68, 2))
-    for r, j in enumerate(idx):
-        maps, aff = samples["frames"][j]
-        desc[r], target[r] = _point_samples(maps, spec, aff, head.points(geom, samples["theta"][j]),
-                                            crops[samples["img"][j]].points)
-    refiner, report = train_refiner(desc, target, samples["is_val"][idx],
-                                    yaw=samples["theta"][idx][:, 1], yaw_edges=yaw_edges,
+    rows = [(samples["frames"][j], samples["theta"][j], crops[samples["img"][j]].points)
+            for j in idx]
+    is_val, yaw = samples["is_val"][idx], samples["theta"][idx][:, 1]
+    for ex in extra:
+        rows += [(fr, th, ex["points"][i])
+                 for i, th, fr in zip(ex["img"], ex["theta"], ex["frames"], strict=True)]
+        is_val = np.concatenate([is_val, ex["is_val"]])
+        yaw = np.concatenate([yaw, ex["theta"][:, 1]])
+    desc = np.empty((len(rows), 68, spec.desc_len), np.float32)
+    target = np.empty((len(rows), 68, 2))
+    for r, ((maps, aff), th, pts) in enumerate(rows):
+        desc[r], target[r] = _point_samples(maps, spec, aff, head.points(geom, th), pts)
+    refiner, report = train_refiner(desc, target, is_val, yaw=yaw, yaw_edges=yaw_edges,
                                     joint_groups=joint)
+    for ex in extra:
+        report[f"n_{ex['kind']}"] = len(ex["img"])
     return refiner, report, idx
 
 
+def _rare_samples(data, wfm, rejected, options, geom, perm, su_mean, lgeom, stages, samples,
+                  crops, say) -> dict | None:
+    """The refinements' own samples of the faces rejected for their fit's residual alone.
+
+    Refitted with the limit ``options.rare_residual`` (cached as the other fits), cut into
+    crops (mirrored, degraded as the others), and run from the main cascade's tracking starts
+    (``options.sdm``'s count per crop, the person's shape units in half) through its stages,
+    as its own training samples are. The generator is its own: the rest of the build is the
+    same with or without them. A face is a validation one when its person is one of the
+    cascade's validation people.
+    """
+    from .adaptations import MAX_FIT_RESIDUAL
+    from .sdm import run_cascade
+
+    cands = [a for a, why in rejected if why.startswith("residual")]
+    if options.rare_residual <= MAX_FIT_RESIDUAL or not cands:
+        return None
+    fitted, _ = _cached_fits(data, wfm, cands, options.n_workers, None, options.depth_scale,
+                             max_residual=options.rare_residual)
+    fitted = [ad for ad in fitted if ad.ann.markup.name == "ibug68"]
+    if not fitted:
+        return None
+    rng = np.random.default_rng([options.seed, 3])
+    rcrops = make_crops(fitted * max(1, options.rare_copies), rng=rng, mirror_perm=perm,
+                        scale_range=options.crop_scale)
+    if options.degrade_fraction > 0:
+        from .adaptations import degrade
+
+        rcrops = [replace(c, image=degrade(c.image, rng)) if rng.random()
+                  < options.degrade_fraction else c for c in rcrops]
+    val_persons = _val_persons(crops, samples)
+    img, thetas, frames, is_val = [], [], [], []
+    rgreys = [to_grey(c.image) for c in rcrops]
+    for i, (c, grey) in enumerate(zip(rcrops, rgreys, strict=True)):
+        for _ in range(options.sdm.n_perturb):
+            track = rng.random() < options.sdm.track_fraction
+            calib = rng.random() < options.sdm.calibrated_fraction
+            th0 = perturb_start(c.theta, su_mean, rng, track=track, calibrated=calib,
+                                spread=options.sdm.track_spread)
+            th, _, frame = run_cascade(grey, lgeom, options.spec, stages, th0,
+                                       return_frame=True)
+            img.append(i)
+            thetas.append(th)
+            frames.append(_half(frame))
+            is_val.append(c.person in val_persons)
+    say(f"rare faces for the refinements: {len(fitted)} refitted (residual <= "
+        f"{options.rare_residual}), {len(rcrops)} crops, {len(img)} samples")
+    return {"kind": "rare", "greys": rgreys, "points": [c.points for c in rcrops],
+            "img": np.array(img), "theta": np.stack(thetas), "frames": frames,
+            "is_val": np.array(is_val, bool)}
+
+
+def _half(frame):
+    """A frame's maps as float16, as ``train_cascade`` keeps its samples' maps.
+
+    A quarter of the memory; the descriptors are normalised.
+    """
+    return frame[0].astype(np.float16), frame[1]
+
+
+def _val_persons(crops, samples) -> set:
+    return {crops[i].person for i, v in zip(samples["img"], samples["is_val"], strict=True)
+            if v}
+
+
+def _detect_samples(greys, crops, options, lgeom, stages, detect_stages, su_mean, samples,
+                    n, say) -> dict | None:
+    """Refinement samples from the detection path, ``n`` of them, one per crop drawn.
+
+    As ``Tracker._fit_from`` fits a detection: a detector start (``perturb_start``, the
+    person's shape units in half) through the detection cascade, then the main cascade from
+    its pose with the units reset (both with their last stage twice more, as
+    ``TrackerOptions.extra_iterations``). The main cascade's own samples all start near the
+    truth, so alone they show the refinements only a tracked frame's errors, never a still's.
+    """
+    from .sdm import run_cascade
+    from .tracker import TrackerOptions
+
+    if n <= 0 or detect_stages is None:
+        return None
+    rng = np.random.default_rng([options.seed, 4])
+    extra = TrackerOptions().extra_iterations
+    dst = tuple(detect_stages) + (detect_stages[-1],) * extra
+    mst = tuple(stages) + (stages[-1],) * extra
+    ib = [i for i, c in enumerate(crops) if c.points is not None]
+    val_persons = _val_persons(crops, samples)
+    img, thetas, frames, is_val = [], [], [], []
+    for i in rng.choice(ib, size=min(len(ib), n), replace=False):
+        fixed = bool(rng.random() < 0.5)
+        th = perturb_start(crops[i].theta, su_mean, rng, track=False, calibrated=fixed)
+        su0 = th[SU].copy()
+        th = run_cascade(greys[i], lgeom, options.spec, dst, th, fixed_su=fixed)[0]
+        th[SU], th[AU] = su0, 0.0
+        th, _, frame = run_cascade(greys[i], lgeom, options.spec, mst, th, fixed_su=fixed,
+                                   return_frame=True)
+        img.append(int(i))
+        thetas.append(th)
+        frames.append(_half(frame))
+        is_val.append(crops[i].person in val_persons)
+    say(f"detection-path samples for the refinements: {len(img)}")
+    return {"kind": "detect", "greys": greys, "points": [c.points for c in crops],
+            "img": np.array(img), "theta": np.stack(thetas), "frames": frames,
+            "is_val": np.array(is_val, bool)}
+
+
 def _train_fine(greys, crops, geom, spec, fine_spec, head, refiner, samples, idx, points,
-                yaw_edges=(), joint=()):
+                yaw_edges=(), joint=(), extra=()):
     """Train the fine refinement on the first refinement's output, same samples.
 
     Each sample's own face frame at ``fine_spec`` is cut from its crop at the sample's final
@@ -648,17 +790,22 @@ def _train_fine(greys, crops, geom, spec, fine_spec, head, refiner, samples, idx
     """
     from .refine import fine_maps, train_refiner
 
-    desc = np.empty((len(idx), len(points), fine_spec.desc_len), np.float32)
-    target = np.empty((len(idx), len(points), 2))
-    for r, j in enumerate(idx):
-        i = samples["img"][j]
-        th = samples["theta"][j]
-        maps, aff = samples["frames"][j]
+    rows = [(greys[samples["img"][j]], samples["frames"][j], samples["theta"][j],
+             crops[samples["img"][j]].points) for j in idx]
+    is_val, yaw = samples["is_val"][idx], samples["theta"][idx][:, 1]
+    for ex in extra:
+        rows += [(ex["greys"][i], fr, th, ex["points"][i])
+                 for i, th, fr in zip(ex["img"], ex["theta"], ex["frames"], strict=True)]
+        is_val = np.concatenate([is_val, ex["is_val"]])
+        yaw = np.concatenate([yaw, ex["theta"][:, 1]])
+    desc = np.empty((len(rows), len(points), fine_spec.desc_len), np.float32)
+    target = np.empty((len(rows), len(points), 2))
+    for r, (grey, (maps, aff), th, pts) in enumerate(rows):
         p1 = refiner.refine(maps, spec, aff, head.points(geom, th), float(th[1]))[0][points]
-        fmaps, faff = fine_maps(greys[i], fine_spec, th)
-        desc[r], target[r] = _point_samples(fmaps, fine_spec, faff, p1, crops[i].points[points])
-    return train_refiner(desc, target, samples["is_val"][idx], alphas=(0.03, 0.1, 0.3, 1.0, 3.0),
-                         yaw=samples["theta"][idx][:, 1], yaw_edges=yaw_edges,
+        fmaps, faff = fine_maps(grey, fine_spec, th)
+        desc[r], target[r] = _point_samples(fmaps, fine_spec, faff, p1, pts[points])
+    return train_refiner(desc, target, is_val, alphas=(0.03, 0.1, 0.3, 1.0, 3.0),
+                         yaw=yaw, yaw_edges=yaw_edges,
                          joint_groups=joint if len(points) == 68 else ())
 
 

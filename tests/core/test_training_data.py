@@ -250,3 +250,74 @@ def test_fits_are_clipped_to_the_training_range_not_its_percentiles(model):
     assert np.all(model.au_min <= model.au_lo) and np.all(model.au_max >= model.au_hi)
     jaw = int(ActionUnit.JAW_DROP)
     assert model.au_max[jaw] > 1.3 * model.au_hi[jaw]
+
+
+def test_rare_faces_and_detection_fits_train_the_refinements(data_dir, model, monkeypatch,
+                                                              tmp_path):
+    """The refinements' extra samples (``BuildOptions.rare_residual``,
+    ``refine_detect_fits``): the faces rejected for their fit's residual alone are refitted
+    under the looser limit, cut with their mirror image and run from tracking starts through
+    the main cascade; the detection path's fits run a detector start through both cascades.
+    Each sample is a pose near its face's markup, with the face frame the refinement reads;
+    a face is a validation one exactly when its person is one of the cascade's."""
+    from service.core import model as M
+    from service.core.adaptations import fit_dataset
+    from service.core.features import orientation_maps
+
+    monkeypatch.setenv("FACETRACK_MODEL_DIR", str(tmp_path))  # the refits' cache
+    anns = [a for a in iter_dataset(data_dir) if a.source == "lfpw_train"][:12]
+    wfm = data_dir / "candide3" / "candide3.wfm"
+    accepted, rejected = fit_dataset(data_dir, wfm, n_workers=1, anns=anns, max_residual=0.0)
+    assert not accepted and all(why.startswith("residual") for _, why in rejected)
+    small = replace_iod(anns[0])
+    rejected = [(small, "face too small (IOD 10.0 px)"), *rejected]  # never refitted
+    geom, lgeom = model.geom, model.lgeom
+    perm = mirror_permutation(geom)
+    fits = fit_dataset(data_dir, wfm, n_workers=1, anns=anns)[0]
+    crops = make_crops(fits, rng=np.random.default_rng(0), mirror_perm=perm)
+    persons = sorted({c.person for c in crops})
+    val = {persons[0]}
+    samples = {"img": np.arange(len(crops)),
+               "is_val": np.array([c.person in val for c in crops])}
+    opts = M.BuildOptions(rare_residual=0.5, n_workers=1, degrade_fraction=0.0)
+    lines: list[str] = []
+    rare = M._rare_samples(data_dir, wfm, rejected, opts, geom, perm, model.su_mean, lgeom,
+                           model.stages, samples, crops, lines.append)
+    assert rare is not None and rare["kind"] == "rare" and lines
+    n_crops = 2 * len(anns)  # every residual rejection refitted, mirrored; the small one not
+    assert len(rare["greys"]) == len(rare["points"]) == n_crops
+    assert len(rare["img"]) == len(rare["frames"]) == n_crops * opts.sdm.n_perturb
+    head = model.heads["ibug68"]
+    map_shape = orientation_maps(np.zeros((model.spec.size,) * 2, np.float32), model.spec).shape
+    for i, th, (maps, aff) in zip(rare["img"], rare["theta"], rare["frames"], strict=True):
+        pts = rare["points"][i]
+        iod = np.linalg.norm(pts[45] - pts[36])
+        assert np.linalg.norm(head.points(geom, th) - pts, axis=1).mean() < 0.15 * iod
+        assert maps.shape == map_shape and aff.shape == (2, 3)
+    assert rare["is_val"].any() and not rare["is_val"].all()
+    # off below the accepted fits' own limit
+    assert M._rare_samples(data_dir, wfm, rejected, M.BuildOptions(rare_residual=0.05), geom,
+                           perm, model.su_mean, lgeom, model.stages, samples, crops,
+                           lines.append) is None
+    det = M._detect_samples([cv2.cvtColor(c.image, cv2.COLOR_BGR2GRAY) for c in crops], crops,
+                            opts, lgeom, model.stages, model.detect_stages, model.su_mean,
+                            samples, 10, lines.append)
+    assert det is not None and det["kind"] == "detect" and len(det["img"]) == 10
+    assert len(set(det["img"].tolist())) == 10  # one per crop drawn
+    for i, th, v in zip(det["img"], det["theta"], det["is_val"], strict=True):
+        pts = det["points"][i]
+        iod = np.linalg.norm(pts[45] - pts[36])
+        assert np.linalg.norm(head.points(geom, th) - pts, axis=1).mean() < 0.15 * iod
+        assert v == (crops[i].person in val)
+    # the default build trains its refinements on both sets
+    rep, opts = model.info["refine_report"], M.BuildOptions()
+    assert rep["n_detect"] == opts.refine_detect_fits
+    assert rep["n_rare"] >= 100 * 2 * opts.sdm.n_perturb  # 100+ faces, mirrored, each start
+
+
+def replace_iod(ann):
+    """``ann`` with its markup shrunk to a 10-pixel inter-ocular distance."""
+    from dataclasses import replace
+
+    c = ann.points.mean(0)
+    return replace(ann, points=c + (ann.points - c) * (10.0 / ann.iod))
