@@ -459,16 +459,14 @@ def build_model(
     head = heads.get("ibug68")
     extra: list[dict] = []
     if options.refine and head is not None:
-        for ex in (_rare_samples(data, wfm, rejected, options, geom, perm, su_mean,
-                                 geom.subset(landmarks), stages, samples, crops, say)
-                   if options.rare_residual > 0 else None,
-                   _detect_samples(greys, crops, options, geom.subset(landmarks), stages,
-                                   detect_stages, su_mean, samples, options.refine_detect_fits,
-                                   say)):
-            if ex is not None:
-                extra.append(ex)
-        refiner, refine_report, pos = _train_refiner(crops, geom, options.spec, head, samples,
-                                                     rng, options.refine_yaw_edges,
+        lgeom = geom.subset(landmarks)
+        extra = [ex for ex in (
+            _rare_samples(data, wfm, rejected, options, geom, perm, su_mean, lgeom, stages,
+                          samples, crops, say),
+            _detect_samples(greys, crops, options, lgeom, stages, detect_stages, su_mean,
+                            samples, options.refine_detect_fits, say)) if ex is not None]
+        refiner, refine_report, pos = _train_refiner(greys, crops, geom, options.spec, head,
+                                                     samples, rng, options.refine_yaw_edges,
                                                      options.refine_joint, extra)
         say(f"landmark refinement: alpha {refine_report['alpha']}, val "
             f"{refine_report['val_px_before']:.2f} -> {refine_report['val_px_after']:.2f} px"
@@ -645,7 +643,8 @@ def _point_samples(maps, spec, aff, points, truth):
     return sample_descriptors(maps, spec, pf), (truth @ lin.T + t) - pf
 
 
-def _train_refiner(crops, geom, spec, head, samples, rng, yaw_edges=(), joint=(), extra=()):
+def _train_refiner(greys, crops, geom, spec, head, samples, rng, yaw_edges=(), joint=(),
+                   extra=()):
     """Train the landmark refinement on the cascade's final training samples (iBUG crops).
 
     ``extra`` adds more sets of samples after the cascade's (:func:`_rare_samples`,
@@ -656,23 +655,50 @@ def _train_refiner(crops, geom, spec, head, samples, rng, yaw_edges=(), joint=()
     idx = np.array([j for j, i in enumerate(samples["img"]) if crops[i].points is not None])
     if len(idx) > _REFINE_SAMPLES:
         idx = np.sort(rng.choice(idx, _REFINE_SAMPLES, replace=False))
-    rows = [(samples["frames"][j], samples["theta"][j], crops[samples["img"][j]].points)
-            for j in idx]
-    is_val, yaw = samples["is_val"][idx], samples["theta"][idx][:, 1]
-    for ex in extra:
-        rows += [(fr, th, ex["points"][i])
-                 for i, th, fr in zip(ex["img"], ex["theta"], ex["frames"], strict=True)]
-        is_val = np.concatenate([is_val, ex["is_val"]])
-        yaw = np.concatenate([yaw, ex["theta"][:, 1]])
+    rows, is_val, yaw = _refine_rows(greys, crops, samples, idx, extra)
     desc = np.empty((len(rows), 68, spec.desc_len), np.float32)
     target = np.empty((len(rows), 68, 2))
-    for r, ((maps, aff), th, pts) in enumerate(rows):
+    for r, (_, (maps, aff), th, pts) in enumerate(rows):
         desc[r], target[r] = _point_samples(maps, spec, aff, head.points(geom, th), pts)
     refiner, report = train_refiner(desc, target, is_val, yaw=yaw, yaw_edges=yaw_edges,
                                     joint_groups=joint)
     for ex in extra:
         report[f"n_{ex['kind']}"] = len(ex["img"])
     return refiner, report, idx
+
+
+def _refine_rows(greys, crops, samples, idx, extra):
+    """The refinements' training rows and their validation flags and fitted yaws.
+
+    A row is ``(grey crop, (maps, affine), final theta, markup)``: the cascade's samples
+    ``idx`` first, then every sample of each ``extra`` set.
+    """
+    rows = [(greys[samples["img"][j]], samples["frames"][j], samples["theta"][j],
+             crops[samples["img"][j]].points) for j in idx]
+    is_val, yaw = samples["is_val"][idx], samples["theta"][idx][:, 1]
+    for ex in extra:
+        rows += [(ex["greys"][i], fr, th, ex["points"][i])
+                 for i, th, fr in zip(ex["img"], ex["theta"], ex["frames"], strict=True)]
+        is_val = np.concatenate([is_val, ex["is_val"]])
+        yaw = np.concatenate([yaw, ex["theta"][:, 1]])
+    return rows, is_val, yaw
+
+
+def _detection_fit(grey, theta_gt, su_mean, rng, lgeom, spec, detect_stages, stages):
+    """One fit of the detection path, as ``Tracker._fit_from`` makes it.
+
+    A detector start (``perturb_start``; the person's shape units, fixed, in half the
+    fits) through ``detect_stages``, then ``stages`` from its pose with the units reset
+    (``Tracker._start``). Returns ``run_cascade``'s theta, last features and frame.
+    """
+    from .sdm import run_cascade
+
+    fixed = bool(rng.random() < 0.5)
+    th = perturb_start(theta_gt, su_mean, rng, track=False, calibrated=fixed)
+    su0 = th[SU].copy()
+    th = run_cascade(grey, lgeom, spec, detect_stages, th, fixed_su=fixed)[0]
+    th[SU], th[AU] = su0, 0.0
+    return run_cascade(grey, lgeom, spec, stages, th, fixed_su=fixed, return_frame=True)
 
 
 def _rare_samples(data, wfm, rejected, options, geom, perm, su_mean, lgeom, stages, samples,
@@ -750,7 +776,6 @@ def _detect_samples(greys, crops, options, lgeom, stages, detect_stages, su_mean
     ``TrackerOptions.extra_iterations``). The main cascade's own samples all start near the
     truth, so alone they show the refinements only a tracked frame's errors, never a still's.
     """
-    from .sdm import run_cascade
     from .tracker import TrackerOptions
 
     if n <= 0 or detect_stages is None:
@@ -763,13 +788,8 @@ def _detect_samples(greys, crops, options, lgeom, stages, detect_stages, su_mean
     val_persons = _val_persons(crops, samples)
     img, thetas, frames, is_val = [], [], [], []
     for i in rng.choice(ib, size=min(len(ib), n), replace=False):
-        fixed = bool(rng.random() < 0.5)
-        th = perturb_start(crops[i].theta, su_mean, rng, track=False, calibrated=fixed)
-        su0 = th[SU].copy()
-        th = run_cascade(greys[i], lgeom, options.spec, dst, th, fixed_su=fixed)[0]
-        th[SU], th[AU] = su0, 0.0
-        th, _, frame = run_cascade(greys[i], lgeom, options.spec, mst, th, fixed_su=fixed,
-                                   return_frame=True)
+        th, _, frame = _detection_fit(greys[i], crops[i].theta, su_mean, rng, lgeom,
+                                      options.spec, dst, mst)
         img.append(int(i))
         thetas.append(th)
         frames.append(_half(frame))
@@ -790,14 +810,7 @@ def _train_fine(greys, crops, geom, spec, fine_spec, head, refiner, samples, idx
     """
     from .refine import fine_maps, train_refiner
 
-    rows = [(greys[samples["img"][j]], samples["frames"][j], samples["theta"][j],
-             crops[samples["img"][j]].points) for j in idx]
-    is_val, yaw = samples["is_val"][idx], samples["theta"][idx][:, 1]
-    for ex in extra:
-        rows += [(ex["greys"][i], fr, th, ex["points"][i])
-                 for i, th, fr in zip(ex["img"], ex["theta"], ex["frames"], strict=True)]
-        is_val = np.concatenate([is_val, ex["is_val"]])
-        yaw = np.concatenate([yaw, ex["theta"][:, 1]])
+    rows, is_val, yaw = _refine_rows(greys, crops, samples, idx, extra)
     desc = np.empty((len(rows), len(points), fine_spec.desc_len), np.float32)
     target = np.empty((len(rows), len(points), 2))
     for r, (grey, (maps, aff), th, pts) in enumerate(rows):
@@ -833,7 +846,6 @@ def _train_quality_markup(greys, crops, geom, spec, landmarks, stages, x_final, 
     with the true error on the converged fits (< 0.1) of the validation people, tracking and
     detection ones alike.
     """
-    from .face import AU
     from .sdm import run_cascade
 
     n_pts = refiner.weights.shape[0]
@@ -852,13 +864,8 @@ def _train_quality_markup(greys, crops, geom, spec, landmarks, stages, x_final, 
     if detect_stages is not None and n_detect > 0:
         assert det_rng is not None
         for i in det_rng.choice(ib, size=min(len(ib), n_detect), replace=False):
-            fixed = bool(det_rng.random() < 0.5)  # the person's shape units, fixed
-            th = perturb_start(crops[i].theta, su_mean, det_rng, track=False, calibrated=fixed)
-            su0 = th[SU].copy()
-            th = run_cascade(greys[i], lgeom, spec, detect_stages, th, fixed_su=fixed)[0]
-            th[SU], th[AU] = su0, 0.0  # Tracker._start
-            th_end, phi, frame = run_cascade(greys[i], lgeom, spec, stages, th, fixed_su=fixed,
-                                             return_frame=True)
+            th_end, phi, frame = _detection_fit(greys[i], crops[i].theta, su_mean, det_rng,
+                                                lgeom, spec, detect_stages, stages)
             p, lengths = _readout(head, geom, th_end, frame, spec, refiner)
             rows.append(np.concatenate([phi, lengths]))
             ys.append(_markup_error(p, crops[i]))
