@@ -465,7 +465,8 @@ def parse_models(specs: list[str]) -> dict:
     times in a detection's fits (``TrackerOptions(extra_iterations=K)``; the default's is 2),
     titerK in a tracked frame's (``track_iterations=K``; the default's is 0), nopredict starts each
     tracked frame from the last pose (``predict_motion=0``; predictNN: NN / 100), nodetect
-    fits detections with the main cascade alone (``detect_cascade=False``).
+    fits detections with the main cascade alone (``detect_cascade=False``), norefit fits a
+    detector's box in one round (``refit_scales=()``, before session 16).
     """
     models = {}
     for spec in specs:
@@ -480,6 +481,8 @@ def parse_models(specs: list[str]) -> dict:
                                        rigid_pitch="cascade" not in flags,
                                        predict_motion=predict_motion(flags),
                                        detect_cascade="nodetect" not in flags,
+                                       refit_scales=() if "norefit" in flags else
+                                       TrackerOptions().refit_scales,
                                        calibration_frames=0 if "nocal" in flags else
                                        TrackerOptions().calibration_frames))
     return models

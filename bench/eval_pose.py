@@ -349,7 +349,8 @@ def main(argv=None) -> int:
         # from the cascade's (TrackerOptions.rigid_zero="cascade", session 8's); noblink: the
         # outer eye corners weigh 1 whatever the lids do (TrackerOptions.rigid_blink_fade=None);
         # depth1: CANDIDE-3's own depth in the rigid fit (TrackerOptions.rigid_depth=1.0);
-        # nopredict: no motion prediction (TrackerOptions.predict_motion=0)
+        # nopredict: no motion prediction (TrackerOptions.predict_motion=0); norefit: a
+        # detector's box fitted in one round (TrackerOptions.refit_scales=())
         if flags & {"joint", "joint51"}:
             JOINT[name] = np.arange(17, 68) if "joint51" in flags else np.arange(68)
         models[name] = (m, TrackerOptions(rigid_pitch="cascade" not in flags,
@@ -361,6 +362,8 @@ def main(argv=None) -> int:
                                           rigid_depth=1.0 if "depth1" in flags
                                           else TrackerOptions().rigid_depth,
                                           predict_motion=predict_motion(flags),
+                                          refit_scales=() if "norefit" in flags
+                                          else TrackerOptions().refit_scales,
                                           extra_iterations=extra_iterations(flags),
                                           track_iterations=track_iterations(flags)))
     res: dict = {"command": " ".join(sys.argv)}

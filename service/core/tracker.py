@@ -95,6 +95,15 @@ class TrackerOptions:
         ``"cascade"`` (Haar cascade only).
     start_scales : tuple of float
         Box sizes (relative) tried as starts for each detector candidate.
+    refit_scales : tuple of float
+        After a detector candidate's starts, the best of them (by the fit-quality estimate)
+        gives a box of its own, the fitted face's (landmark-box convention, as the model's
+        starts are placed), and these sizes of that box are fitted again; their best stands
+        for the candidate (the first round's only when none of them agrees with the
+        detector's box). A detector's box can sit well off the face it found (a
+        head-and-shoulders box, a box on half a face) and every start from it lands wrong;
+        the first fit's own box is nearer the face whatever the detector did. Empty: one
+        round. Only detections pay for it (BENCHMARKS.md, issue 10 session 16).
     min_box_agreement : float
         A detection's fitted mesh must overlap its box by this IoU to be considered.
     rotated_search_every : int
@@ -182,6 +191,7 @@ class TrackerOptions:
     min_scale_px: float = 8.0
     detector: str = "combined"
     start_scales: tuple[float, ...] = (0.85, 1.0, 1.18)
+    refit_scales: tuple[float, ...] = (0.85, 1.0, 1.18)
     min_box_agreement: float = 0.3
     rotated_search_every: int = 3
     max_detect_side: int = 640
@@ -270,6 +280,16 @@ def _check_image(image: object) -> NDArray[np.uint8]:
     if min(image.shape[:2]) < 16:
         raise ValueError(f"image too small: {image.shape[1]}x{image.shape[0]}")
     return image
+
+
+#: A detection's second round (``TrackerOptions.refit_scales``) starts at the first fit's
+#: in-plane rotation only when that fit turned the face by more than this (radians, 20
+#: degrees) from the detector's angle; else at the detector's. A skin blob's angle can be
+#: far off the face's (44 degrees on d9 after a jump, where the first fit found the face
+#: upright), while a small turn from an upright Haar box is mostly a poor first fit's: with
+#: the fit's rotation always, the held-out stills lose most of the second round's gain
+#: (0.0459 against 0.0451; BENCHMARKS.md, issue 10 session 16).
+REFIT_TURN = 0.35
 
 
 def _mesh_box(model: ActiveModel, theta: NDArray[np.float64]) -> Box:
@@ -655,11 +675,12 @@ class Tracker:
                         ) -> Candidate | None:
         """Fit every detector candidate (at several sizes) and the current track; best wins.
 
-        A detection's fit must also agree with its box (mesh box IoU), so a degenerate fit
-        (a shrunken or drifted mesh that happens to score well) is never accepted.
+        Each candidate is fitted in two rounds: its box's ``start_scales``, then
+        ``refit_scales`` of the best first fit's own face box (see ``TrackerOptions``). A
+        detection's fit must also agree with the detector's box (mesh box IoU), so a
+        degenerate fit (a shrunken or drifted mesh that happens to score well) is never
+        accepted.
         """
-        from .detect import box_iou
-
         assert self.finder is not None
         bgr = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
         boxes = self.finder(bgr, ts)[: self.options.max_candidates]
@@ -686,13 +707,18 @@ class Tracker:
             boxes = [scale_box(b, k) for b in found]
         cands = [] if current is None else [current]
         for b in boxes:
-            for k in self.options.start_scales:
-                th0 = self.model.pose_from_box(b.x, b.y, b.width * k, b.angle)
-                th0[SU] = self.shape_units
-                c = self._fit_from(image, th0)
-                if box_iou(_mesh_box(self.model, c.theta), b) < self.options.min_box_agreement:
-                    continue
-                cands.append(Candidate(c.theta, c.error, b.source, c.landmarks))
+            found = self._fit_box(image, b, b.angle, b, self.options.start_scales)
+            top = min(found, key=lambda c: c.error, default=None)
+            if top is not None and self.options.refit_scales and math.isfinite(top.error):
+                # the fitted face's box, at the detector's angle unless the fit turned the
+                # face far from it (a skin blob's angle can be 40 degrees off the face's)
+                ang = -float(top.theta[2])
+                if abs(ang - b.angle) <= REFIT_TURN:
+                    ang = b.angle
+                again = self._fit_box(image, _mesh_box(self.model, top.theta), ang, b,
+                                      self.options.refit_scales)
+                found = again or found
+            cands += found
         if not cands:
             return None
         best = min(cands, key=lambda c: c.error)
@@ -701,6 +727,23 @@ class Tracker:
         if best.source != "track" and best.error <= self.error_threshold:
             self.detection_sources[best.source] = self.detection_sources.get(best.source, 0) + 1
         return best
+
+    def _fit_box(self, image, start: Box, angle: float, box: Box, scales: tuple[float, ...]
+                 ) -> list[Candidate]:
+        """Fits from ``scales`` sizes of ``start`` that agree with the detector's ``box``.
+
+        ``angle``: the starts' in-plane rotation (radians, the :class:`Box` convention).
+        """
+        from .detect import box_iou
+
+        out = []
+        for k in scales:
+            th0 = self.model.pose_from_box(start.x, start.y, start.width * k, angle)
+            th0[SU] = self.shape_units
+            c = self._fit_from(image, th0)
+            if box_iou(_mesh_box(self.model, c.theta), box) >= self.options.min_box_agreement:
+                out.append(Candidate(c.theta, c.error, box.source, c.landmarks))
+        return out
 
     def _plausible(self, th: NDArray[np.float64], shape: tuple[int, ...]) -> bool:
         h, w = shape[:2]

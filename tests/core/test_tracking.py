@@ -157,6 +157,65 @@ def test_detections_fit_better_with_the_detection_cascade_first(model, lfpw_test
     assert np.mean(errs[True]) < np.mean(errs[False]), {k: np.mean(v) for k, v in errs.items()}
 
 
+def test_a_detection_fits_again_from_its_own_face_box(model, lfpw_test_faces):
+    """A detector's box can sit well off the face it found. A detection fits the box's
+    starts, then fits again from the best fit's own box (``refit_scales``), and that round's
+    best stands for the box. On people no model saw, from boxes moved off the face (a
+    head-and-shoulders box, a box moved sideways, a box at a wrong angle), the landmarks end
+    nearer the markup with the second round than without it; from the Haar box they are no
+    worse. The second round's starts are placed on the first round's fitted face, at the
+    detector's angle unless that fit turned the face by more than ``REFIT_TURN``."""
+    from dataclasses import replace
+
+    from service.core.tracker import REFIT_TURN, TrackerOptions, _mesh_box
+    from service.core.types import Box
+
+    assert TrackerOptions().refit_scales == TrackerOptions().start_scales
+
+    def off(box: Box, kind: str) -> Box:
+        w = box.width
+        if kind == "shoulders":  # 1.5 times as large, its centre moved down to the chin
+            return replace(box, y=box.y + 0.25 * w, width=1.5 * w, height=1.5 * box.height)
+        if kind == "beside":  # moved sideways by 0.3 of its width
+            return replace(box, x=box.x + 0.3 * w)
+        if kind == "tilted":  # a skin blob's angle: 34 degrees off the upright face
+            return replace(box, angle=0.6)
+        return box
+
+    errs: dict[tuple[str, bool], list] = {}
+    for a, img, box in lfpw_test_faces:
+        for kind in ("haar", "shoulders", "beside", "tilted"):
+            b = off(box, kind)
+            for refit in (False, True):
+                opt = TrackerOptions(refit_scales=TrackerOptions().refit_scales if refit else ())
+                c = Tracker(model, opt, finder=lambda im, ts, b=b: [b])._best_detection(img, 0)
+                e = np.inf if c is None else np.linalg.norm(c.landmarks - a.points, axis=1).mean()
+                errs.setdefault((kind, refit), []).append(e / a.iod)
+    mean = {k: float(np.mean(np.minimum(v, 1.0))) for k, v in errs.items()}
+    assert len(errs["haar", True]) >= 30
+    assert mean["beside", True] < 0.7 * mean["beside", False], mean
+    assert mean["shoulders", True] < mean["shoulders", False], mean
+    assert mean["tilted", True] < 0.95 * mean["tilted", False], mean
+    assert mean["haar", True] <= 1.02 * mean["haar", False], mean
+
+    # the second round: as many fits again, from the first round's best fit's box
+    a, img, box = lfpw_test_faces[0]
+    tr = Tracker(model, TrackerOptions(), finder=lambda im, ts, b=box: [b])
+    starts = []
+    fit_from = tr._fit_from
+    tr._fit_from = lambda image, th0: (starts.append(th0.copy()), fit_from(image, th0))[1]
+    first = Tracker(model, TrackerOptions(refit_scales=()), finder=lambda im, ts, b=box: [b])
+    top = first._best_detection(img, 0)
+    tr._best_detection(img, 0)
+    n = len(TrackerOptions().start_scales)
+    assert len(starts) == n + len(TrackerOptions().refit_scales)
+    mb = _mesh_box(model, top.theta)
+    turn = -top.theta[2]
+    want = model.pose_from_box(mb.x, mb.y, mb.width,
+                               turn if abs(turn - box.angle) > REFIT_TURN else box.angle)
+    np.testing.assert_allclose(starts[n + 1][2:6], want[2:6], rtol=1e-6)
+
+
 def test_paper_search_reduces_a_known_pose_perturbation(model, rendered, geom):
     aam = model.paper["rgb"]
     th_true = rendered.theta.copy()
