@@ -98,12 +98,13 @@ class TrackerOptions:
     refit_scales : tuple of float
         After a detector candidate's starts, the best of them (by the fit-quality estimate)
         gives a box of its own, the fitted face's (landmark-box convention, as the model's
-        starts are placed), and these sizes of that box are fitted again; their best stands
-        for the candidate (the first round's only when none of them agrees with the
-        detector's box). A detector's box can sit well off the face it found (a
-        head-and-shoulders box, a box on half a face) and every start from it lands wrong;
-        the first fit's own box is nearer the face whatever the detector did. Empty: one
-        round. Only detections pay for it (BENCHMARKS.md, issue 10 session 16).
+        starts are placed), and these sizes of that box are fitted again, each kept if it
+        agrees with that box (``min_box_agreement``); their best stands for the candidate
+        (the first round's only when none is kept). A detector's box can sit well off the
+        face it found (a head-and-shoulders box, a box on half a face) and every start from
+        it lands wrong; the first fit's own box is nearer the face whatever the detector
+        did. Empty: one round. Only detections pay for it (BENCHMARKS.md, issue 10 session
+        16).
     min_box_agreement : float
         A detection's fitted mesh must overlap its box by this IoU to be considered.
     rotated_search_every : int
@@ -677,9 +678,9 @@ class Tracker:
 
         Each candidate is fitted in two rounds: its box's ``start_scales``, then
         ``refit_scales`` of the best first fit's own face box (see ``TrackerOptions``). A
-        detection's fit must also agree with the detector's box (mesh box IoU), so a
-        degenerate fit (a shrunken or drifted mesh that happens to score well) is never
-        accepted.
+        first-round fit must agree with the detector's box (mesh box IoU), a second-round
+        fit with the first fit's, so a degenerate fit (a shrunken or drifted mesh that
+        happens to score well) is never accepted.
         """
         assert self.finder is not None
         bgr = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
@@ -715,9 +716,9 @@ class Tracker:
                 ang = -float(top.theta[2])
                 if abs(ang - b.angle) <= REFIT_TURN:
                     ang = b.angle
-                again = self._fit_box(image, _mesh_box(self.model, top.theta), ang, b,
-                                      self.options.refit_scales)
-                found = again or found
+                face = _mesh_box(self.model, top.theta)
+                again = self._fit_box(image, face, ang, face, self.options.refit_scales)
+                found = [replace(c, source=b.source) for c in again] or found
             cands += found
         if not cands:
             return None
@@ -730,7 +731,7 @@ class Tracker:
 
     def _fit_box(self, image, start: Box, angle: float, box: Box, scales: tuple[float, ...]
                  ) -> list[Candidate]:
-        """Fits from ``scales`` sizes of ``start`` that agree with the detector's ``box``.
+        """Fits from ``scales`` sizes of ``start`` that agree with ``box`` (mesh box IoU).
 
         ``angle``: the starts' in-plane rotation (radians, the :class:`Box` convention).
         """

@@ -164,7 +164,8 @@ def test_a_detection_fits_again_from_its_own_face_box(model, lfpw_test_faces):
     head-and-shoulders box, a box moved sideways, a box at a wrong angle), the landmarks end
     nearer the markup with the second round than without it; from the Haar box they are no
     worse. The second round's starts are placed on the first round's fitted face, at the
-    detector's angle unless that fit turned the face by more than ``REFIT_TURN``."""
+    detector's angle unless that fit turned the face by more than ``REFIT_TURN``, and its
+    fits need only agree with that face's box."""
     from dataclasses import replace
 
     from service.core.tracker import REFIT_TURN, TrackerOptions, _mesh_box
@@ -174,8 +175,9 @@ def test_a_detection_fits_again_from_its_own_face_box(model, lfpw_test_faces):
 
     def off(box: Box, kind: str) -> Box:
         w = box.width
-        if kind == "shoulders":  # 1.5 times as large, its centre moved down to the chin
-            return replace(box, y=box.y + 0.25 * w, width=1.5 * w, height=1.5 * box.height)
+        if kind == "shoulders":  # 1.9 times as large, its centre moved down to the chin: the
+            # face overlaps it by less than min_box_agreement
+            return replace(box, y=box.y + 0.4 * w, width=1.9 * w, height=1.9 * box.height)
         if kind == "beside":  # moved sideways by 0.3 of its width
             return replace(box, x=box.x + 0.3 * w)
         if kind == "tilted":  # a skin blob's angle: 34 degrees off the upright face
@@ -194,7 +196,7 @@ def test_a_detection_fits_again_from_its_own_face_box(model, lfpw_test_faces):
     mean = {k: float(np.mean(np.minimum(v, 1.0))) for k, v in errs.items()}
     assert len(errs["haar", True]) >= 30
     assert mean["beside", True] < 0.7 * mean["beside", False], mean
-    assert mean["shoulders", True] < mean["shoulders", False], mean
+    assert mean["shoulders", True] < 0.6 * mean["shoulders", False], mean
     assert mean["tilted", True] < 0.95 * mean["tilted", False], mean
     assert mean["haar", True] <= 1.02 * mean["haar", False], mean
 
