@@ -227,6 +227,12 @@ class TrackerOptions:
             raise ValueError(f"rigid_zero must be 'shape' or 'cascade', got {self.rigid_zero!r}")
         if not 0.5 <= self.rigid_depth <= 2.0:
             raise ValueError(f"rigid_depth must be in [0.5, 2], got {self.rigid_depth}")
+        for name in ("start_scales", "refit_scales"):
+            scales = getattr(self, name)
+            if not all(0.1 <= float(k) <= 10.0 for k in scales) or (
+                    name == "start_scales" and not scales):
+                raise ValueError(f"{name} must be sizes in [0.1, 10] (start_scales at least "
+                                 f"one), got {scales!r}")
         f = self.rigid_blink_fade
         if f is not None and not (len(f) == 2 and float(f[0]) < float(f[1])):
             raise ValueError(f"rigid_blink_fade must be None or (lo, hi) with lo < hi, got {f!r}")

@@ -172,6 +172,9 @@ def test_a_detection_fits_again_from_its_own_face_box(model, lfpw_test_faces):
     from service.core.types import Box
 
     assert TrackerOptions().refit_scales == TrackerOptions().start_scales
+    for bad in ({"refit_scales": (0.0,)}, {"start_scales": ()}, {"refit_scales": (float("nan"),)}):
+        with pytest.raises(ValueError, match="scales"):
+            TrackerOptions(**bad)
 
     def off(box: Box, kind: str) -> Box:
         w = box.width
