@@ -114,6 +114,9 @@ def synth(models: dict, n_seq: int, rng, peer=None) -> dict:
             # skip the first 10 frames (detection, calibration starts)
             neutral = ok & ~on
             neutral[:10] = False
+            if not (neutral.any() and (on & ok).any()):  # never tracked: counted as lost
+                rows[name]["pitch_dev_max"].append(float("nan"))
+                continue
             dev = np.degrees(pose[:, 0]) - np.nanmedian(np.degrees(pose[neutral, 0]))
             rows[name]["pitch_dev_max"].append(float(np.nanmax(np.abs(dev[on & ok]))))
             rows[name]["dev"].append(dev[10:])
@@ -122,14 +125,17 @@ def synth(models: dict, n_seq: int, rng, peer=None) -> dict:
             f"{n} pitch err {rows[n]['pitch_err'][-1]:.1f} deg, expression dev max "
             f"{rows[n]['pitch_dev_max'][-1]:.1f}" for n in names))
     for name, r in rows.items():
-        dev = np.concatenate(r["dev"])
-        au = np.concatenate(r["au"])
+        dev = np.concatenate(r["dev"]) if r["dev"] else np.zeros(0)
+        au = np.concatenate(r["au"]) if r["au"] else np.zeros((0, 7))
         out[name] = {
-            "pitch_abs_err_deg": float(np.mean(r["pitch_err"])),
-            "yaw_abs_err_deg": float(np.mean(r["yaw_err"])),
-            "roll_abs_err_deg": float(np.mean(r["roll_err"])),
-            "pitch_expression_dev_max_deg_mean": float(np.mean(r["pitch_dev_max"])),
-            "pitch_expression_dev_max_deg_worst": float(np.max(r["pitch_dev_max"])),
+            "pitch_abs_err_deg": float(np.nanmean(r["pitch_err"])),
+            "pitch_abs_err_deg_median": float(np.nanmedian(r["pitch_err"])),
+            "pitch_abs_err_deg_per_sequence": [round(v, 2) for v in r["pitch_err"]],
+            "yaw_abs_err_deg": float(np.nanmean(r["yaw_err"])),
+            "roll_abs_err_deg": float(np.nanmean(r["roll_err"])),
+            "pitch_expression_dev_max_deg_mean": float(np.nanmean(r["pitch_dev_max"])),
+            "pitch_expression_dev_max_deg_worst": float(np.nanmax(r["pitch_dev_max"])),
+            "sequences_without_face": int(np.isnan(r["pitch_dev_max"]).sum()),
             "pitch_expression_dev_sd_deg": float(np.nanstd(dev)),
             "corr_pitch_dev_with_au": {AU_NAMES[j]: _corr(dev, au[:, j]) for j in range(7)
                                        if np.abs(au[:, j]).max() > 0},
@@ -279,18 +285,21 @@ def tables(res: dict) -> str:
     if s:
         lines += [f"\n**Synthetic expression renders** ({s['n_sequences']} held-out stills, head "
                   "fixed, 190 frames)\n",
-                  "| model | pitch abs err (deg) | yaw | roll | expression-induced pitch dev, "
-                  "max per seq mean / worst (deg) | dev sd | r(dev, AU) |",
-                  "|---|---|---|---|---|---|---|"]
+                  "| model | pitch abs err, mean / median (deg) | yaw | roll | expression-induced "
+                  "pitch dev, max per seq mean / worst (deg) | dev sd | r(dev, AU) | sequences "
+                  "never tracked |",
+                  "|---|---|---|---|---|---|---|---|"]
         for n, r in s.items():
             if not isinstance(r, dict):
                 continue
             cr = ", ".join(f"{k} {v:+.2f}" for k, v in r["corr_pitch_dev_with_au"].items())
-            lines.append(f"| {n} | {r['pitch_abs_err_deg']:.2f} | {r['yaw_abs_err_deg']:.2f} | "
-                         f"{r['roll_abs_err_deg']:.2f} | "
+            med = r.get("pitch_abs_err_deg_median", float("nan"))
+            lines.append(f"| {n} | {r['pitch_abs_err_deg']:.2f} / {med:.2f} | "
+                         f"{r['yaw_abs_err_deg']:.2f} | {r['roll_abs_err_deg']:.2f} | "
                          f"{r['pitch_expression_dev_max_deg_mean']:.2f} / "
                          f"{r['pitch_expression_dev_max_deg_worst']:.2f} | "
-                         f"{r['pitch_expression_dev_sd_deg']:.2f} | {cr} |")
+                         f"{r['pitch_expression_dev_sd_deg']:.2f} | {cr} | "
+                         f"{r.get('sequences_without_face', 0)} |")
     c = res.get("clips")
     if c:
         who = next(iter(c.values())).get("independent", "dlib")
