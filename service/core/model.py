@@ -33,7 +33,15 @@ from .annotations import IBUG68, IMM58
 from .face import AU, N_AU, SU, FaceGeometry
 from .features import FrameSpec, warm_up
 from .refine import JOINT_GROUPS, JointMaps, LandmarkRefiner
-from .sdm import SdmOptions, SdmStage, fit_ridge, perturb_start, to_grey, train_cascade
+from .sdm import (
+    SdmOptions,
+    SdmStage,
+    fit_ridge,
+    perturb_start,
+    to_grey,
+    train_cascade,
+    training_start,
+)
 
 __all__ = [
     "ActiveModel",
@@ -60,6 +68,12 @@ def _ro(a: NDArray) -> NDArray:
     a = np.ascontiguousarray(a)
     a.setflags(write=False)
     return a
+
+
+def last_repeated(stages, extra: int) -> tuple[SdmStage, ...]:
+    """``stages`` with the last one applied ``extra`` more times (the same object)."""
+    stages = tuple(stages)
+    return stages + (stages[-1],) * extra
 
 
 @dataclass(frozen=True)
@@ -185,7 +199,7 @@ class ActiveModel:
             st = self.detect_stages if detect else self.stages
             if st is None:
                 raise ValueError("this model has no detection cascade")
-            got = cache[(extra, detect)] = st + (st[-1],) * extra
+            got = cache[(extra, detect)] = last_repeated(st, extra)
         return got
 
     @property
@@ -417,14 +431,7 @@ def build_model(
     if options.expression_fraction > 0:
         crops, n_expr = _expression_crops(crops, geom, au, options.expression_fraction, rng,
                                           options.expression_points)
-    n_deg = 0
-    if options.degrade_fraction > 0:
-        from .adaptations import degrade
-
-        for i, c in enumerate(crops):
-            if rng.random() < options.degrade_fraction:
-                crops[i] = replace(c, image=degrade(c.image, rng))
-                n_deg += 1
+    crops, n_deg = _degraded(crops, options.degrade_fraction, rng)
     greys = [to_grey(c.image) for c in crops]
     say(f"training crops: {len(crops)} (with mirrored faces; {n_expr} re-rendered with other "
         f"action units, {n_deg} degraded; {len(opened)} open-mouth faces cut "
@@ -726,20 +733,13 @@ def _rare_samples(data, wfm, rejected, options, geom, perm, su_mean, lgeom, stag
     rng = np.random.default_rng([options.seed, 3])
     rcrops = make_crops(fitted * max(1, options.rare_copies), rng=rng, mirror_perm=perm,
                         scale_range=options.crop_scale)
-    if options.degrade_fraction > 0:
-        from .adaptations import degrade
-
-        rcrops = [replace(c, image=degrade(c.image, rng)) if rng.random()
-                  < options.degrade_fraction else c for c in rcrops]
+    rcrops = _degraded(rcrops, options.degrade_fraction, rng)[0]
     val_persons = _val_persons(crops, samples)
     img, thetas, frames, is_val = [], [], [], []
     rgreys = [to_grey(c.image) for c in rcrops]
     for i, (c, grey) in enumerate(zip(rcrops, rgreys, strict=True)):
         for _ in range(options.sdm.n_perturb):
-            track = rng.random() < options.sdm.track_fraction
-            calib = rng.random() < options.sdm.calibrated_fraction
-            th0 = perturb_start(c.theta, su_mean, rng, track=track, calibrated=calib,
-                                spread=options.sdm.track_spread)
+            th0 = training_start(c.theta, su_mean, rng, options.sdm)
             th, _, frame = run_cascade(grey, lgeom, options.spec, stages, th0,
                                        return_frame=True)
             img.append(i)
@@ -751,6 +751,24 @@ def _rare_samples(data, wfm, rejected, options, geom, perm, su_mean, lgeom, stag
     return {"kind": "rare", "greys": rgreys, "points": [c.points for c in rcrops],
             "img": np.array(img), "theta": np.stack(thetas), "frames": frames,
             "is_val": np.array(is_val, bool)}
+
+
+def _degraded(crops, fraction, rng):
+    """``crops`` with a share ``fraction`` degraded, and how many were.
+
+    The degradations are video-phone ones (``adaptations.degrade``), drawn crop by crop.
+    """
+    if fraction <= 0:
+        return list(crops), 0
+    from .adaptations import degrade
+
+    out, n = [], 0
+    for c in crops:
+        if rng.random() < fraction:
+            c = replace(c, image=degrade(c.image, rng))
+            n += 1
+        out.append(c)
+    return out, n
 
 
 def _half(frame):
@@ -782,8 +800,7 @@ def _detect_samples(greys, crops, options, lgeom, stages, detect_stages, su_mean
         return None
     rng = np.random.default_rng([options.seed, 4])
     extra = TrackerOptions().extra_iterations
-    dst = tuple(detect_stages) + (detect_stages[-1],) * extra
-    mst = tuple(stages) + (stages[-1],) * extra
+    dst, mst = last_repeated(detect_stages, extra), last_repeated(stages, extra)
     ib = [i for i, c in enumerate(crops) if c.points is not None]
     val_persons = _val_persons(crops, samples)
     img, thetas, frames, is_val = [], [], [], []

@@ -39,6 +39,7 @@ __all__ = [
     "to_norm_delta",
     "apply_norm_delta",
     "perturb_start",
+    "training_start",
     "extract",
     "fit_ridge",
     "cascade_step",
@@ -129,6 +130,19 @@ def apply_norm_delta(th: NDArray[np.float64], n: NDArray[np.float64]) -> NDArray
     out[..., 4] = th[..., 4] + s * (-sn * n[..., 3] + c * n[..., 4])
     out[..., 5] = s * np.exp(n[..., 5])
     return out
+
+
+def training_start(theta_gt: NDArray[np.float64], su_mean: NDArray[np.float64],
+                   rng: np.random.Generator, options: SdmOptions) -> NDArray[np.float64]:
+    """One of :func:`train_cascade`'s starts for a face (:func:`perturb_start`).
+
+    A tracking start (a share ``options.track_fraction``) or a detection one, with the
+    person's true shape units in a share ``options.calibrated_fraction``.
+    """
+    track = rng.random() < options.track_fraction
+    calib = rng.random() < options.calibrated_fraction
+    return perturb_start(theta_gt, su_mean, rng, track=track, calibrated=calib,
+                         spread=options.track_spread)
 
 
 def perturb_start(
@@ -282,12 +296,7 @@ def train_cascade(
     samples: list[_Sample] = []
     for i in range(n_img):
         for _ in range(options.n_perturb):
-            track = rng.random() < options.track_fraction
-            calib = rng.random() < options.calibrated_fraction
-            samples.append(
-                _Sample(i, perturb_start(thetas[i], su_mean, rng, track=track, calibrated=calib,
-                                         spread=options.track_spread))
-            )
+            samples.append(_Sample(i, training_start(thetas[i], su_mean, rng, options)))
     uniq = sorted(set(persons))
     val_persons = set(rng.choice(uniq, size=max(1, len(uniq) // 10), replace=False).tolist())
     is_val = np.array([persons[s.img] in val_persons for s in samples])

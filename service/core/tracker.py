@@ -714,7 +714,7 @@ class Tracker:
             boxes = [scale_box(b, k) for b in found]
         cands = [] if current is None else [current]
         for b in boxes:
-            found = self._fit_box(image, b, b.angle, b, self.options.start_scales)
+            found = self._fit_box(image, b, b.angle, b, self.options.start_scales, b.source)
             top = min(found, key=lambda c: c.error, default=None)
             if top is not None and self.options.refit_scales and math.isfinite(top.error):
                 # the fitted face's box, at the detector's angle unless the fit turned the
@@ -723,8 +723,8 @@ class Tracker:
                 if abs(ang - b.angle) <= REFIT_TURN:
                     ang = b.angle
                 face = _mesh_box(self.model, top.theta)
-                again = self._fit_box(image, face, ang, face, self.options.refit_scales)
-                found = [replace(c, source=b.source) for c in again] or found
+                found = self._fit_box(image, face, ang, face, self.options.refit_scales,
+                                      b.source) or found
             cands += found
         if not cands:
             return None
@@ -735,11 +735,12 @@ class Tracker:
             self.detection_sources[best.source] = self.detection_sources.get(best.source, 0) + 1
         return best
 
-    def _fit_box(self, image, start: Box, angle: float, box: Box, scales: tuple[float, ...]
-                 ) -> list[Candidate]:
+    def _fit_box(self, image, start: Box, angle: float, box: Box, scales: tuple[float, ...],
+                 source: str) -> list[Candidate]:
         """Fits from ``scales`` sizes of ``start`` that agree with ``box`` (mesh box IoU).
 
-        ``angle``: the starts' in-plane rotation (radians, the :class:`Box` convention).
+        ``angle``: the starts' in-plane rotation (radians, the :class:`Box` convention);
+        ``source``: the detector's, which the candidates carry.
         """
         from .detect import box_iou
 
@@ -749,7 +750,7 @@ class Tracker:
             th0[SU] = self.shape_units
             c = self._fit_from(image, th0)
             if box_iou(_mesh_box(self.model, c.theta), box) >= self.options.min_box_agreement:
-                out.append(Candidate(c.theta, c.error, box.source, c.landmarks))
+                out.append(Candidate(c.theta, c.error, source, c.landmarks))
         return out
 
     def _plausible(self, th: NDArray[np.float64], shape: tuple[int, ...]) -> bool:
